@@ -6,6 +6,8 @@ Examples::
     python -m experiments.bench --preset paper                    # 256×512, full-width UNet (slow)
     python -m experiments.bench --sections step --methods ours,flip
     python -m experiments.bench --sections subsample,adapt,xla,torch   # the opt-in studies
+    python -m experiments.bench --preset paper --sections step \
+        --xla-flags=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED
 
 Every measurement runs in a fresh child process (``--child``, internal): peak RSS is then the
 measurement's own, XLA flags and the host device count can differ per measurement, and
@@ -130,7 +132,7 @@ def _bench_presets() -> Dict[str, BenchPreset]:
                              network_batches=(2,), torch_batches=(2,), timeout_s=600),
         "default": BenchPreset("default", "default", default_adapt, repeats=3, methods=ALL_METHODS,
                                knn_points=(1024, 2048, 4096, 8192, 16384), knn_clouds=10,
-                               subsample_points=(256, 512, 1024, 2048, 4096),
+                               subsample_points=(256, 1024, 4096),
                                scaling_batches=(1, 2, 4), scaling_views=(2, 5, 10), devices=(1, 2),
                                network_batches=(4, 40), torch_batches=(4, 40), timeout_s=1200),
         "paper": BenchPreset("paper", "paper", paper_adapt, repeats=2, methods=("ours",),
@@ -549,12 +551,15 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     compiled, compile_s = _compile(step, first_state, batch, key)
     out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "M": config.num_points,
                            "resolution": [height, width], "compile_s": compile_s,
-                           "xla_memory": _xla_memory(compiled), "rss_after_setup_mb": rss_setup}
+                           "xla_memory": _xla_memory(compiled), "rss_after_setup_mb": rss_setup,
+                           "rss_after_compile_mb": peak_rss_mb()}
     logs = {}
     for br in branches:  # the first call after a compile is never timed
         _, step_logs = _block(compiled(states[br], batch, key))
         logs[br] = {k: float(v) for k, v in step_logs.items()}
     out["logs"] = logs
+    # The step's own peak (before any network-alone function is compiled or run here).
+    out["step_peak_rss_mb"] = peak_rss_mb()
 
     work = required_work(method.name, b, n, pseudo_label_rotations=config.pseudo_label_rotations) \
         if task.get("network", True) else []
@@ -684,8 +689,53 @@ def _target_images(model_preset: str, num: int) -> Tuple[np.ndarray, np.ndarray,
     return images, depths, "rendered target-style scenes"
 
 
+def weighted_full_chamfer_normal(depth, view_depth, view_valid, rotation, translation, *, num_neighbors: int,
+                                 max_sq_dist: float):
+    """What the M-point Chamfer / normal losses estimate, evaluated on every pixel.
+
+    The losses draw M query pixels of D̂ with probability ∝ cos(latitude) (solid angle), so
+    as M grows they tend to the solid-angle-weighted mean over all pixels — not to the plain
+    per-pixel mean that ``num_points = H·W`` computes (every pixel drawn once, poles
+    over-weighted). Same formulas as ``losses.chamfer_normal_loss`` (dense references, the
+    outlier cut, PCA normals from D̂'s full cloud), each query weighted by cos(latitude).
+    Returns ``(chamfer (), normal ())``.
+    """
+    import jax.numpy as jnp
+
+    from pcal_jax import pointcloud, sphere, warp
+
+    height, width = depth.shape
+    _, lat = sphere.pixel_lonlat(height, width)
+    weight = jnp.cos(lat).reshape(-1)
+    src = warp.transform_points(sphere.depth_to_points(depth).reshape(-1, 3), rotation, translation)
+    src_ok = (depth > 0).reshape(-1)
+    view = sphere.depth_to_points(view_depth).reshape(-1, 3)
+    view_ok = (view_valid & (view_depth > 0)).reshape(-1)
+    grid = (height, width)
+    sq, idx = pointcloud.knn(src, view, num_neighbors, ref_valid=view_ok, ref_grid=grid)
+    nearest = sq[:, 0]
+    used = src_ok & (nearest < max_sq_dist)
+    w_used = jnp.where(used, weight, 0.0)
+    chamfer = jnp.sum(w_used * jnp.where(used, nearest, 0.0)) / jnp.maximum(jnp.sum(w_used), 1e-12)
+    normals = pointcloud.estimate_normals(src, num_neighbors, valid=src_ok, reference=src, reference_valid=src_ok,
+                                          reference_grid=grid)
+    has_normal = jnp.any(normals != 0, axis=-1)
+    offsets = jnp.where(jnp.isfinite(sq)[..., None], view[jnp.maximum(idx, 0)] - src[:, None, :], 0.0)
+    plane = jnp.abs(jnp.sum(normals[:, None, :] * offsets, axis=-1))
+    pairs = (used & has_normal)[:, None] & jnp.isfinite(sq)
+    w_pairs = jnp.where(pairs, weight[:, None], 0.0)
+    normal = jnp.sum(w_pairs * jnp.where(pairs, plane, 0.0)) / jnp.maximum(jnp.sum(w_pairs), 1e-12)
+    return chamfer, normal
+
+
 def task_subsample(task: Mapping[str, Any]) -> Dict[str, Any]:
-    """Subsampled (M points) Chamfer and normal losses against their full-resolution values."""
+    """M-point Chamfer and normal losses against their full-resolution values, and their gradients.
+
+    The network's real predictions (the shipped source checkpoint when present) on target
+    images and on pose views of them. Values: mean ± std over subsampling keys. Gradients:
+    w.r.t. the network's parameters (what adaptation follows), cosine to the full-resolution
+    gradient — one key's, and the mean over the keys'.
+    """
     import jax
     import jax.numpy as jnp
 
@@ -696,49 +746,59 @@ def task_subsample(task: Mapping[str, Any]) -> Dict[str, Any]:
     model = make_model(preset.model)
     height, width = model.config.resolution
     variables, source = _source_network(preset.model)
-    images_np, _, data_source = _target_images(preset.model, int(task.get("images", 4)))
+    images_np, _, data_source = _target_images(preset.model, int(task.get("images", 2)))
     images = jnp.asarray(images_np)
-    cfg = preset.adapt.replace(num_views=int(task.get("views", 2)), delta_low=-1.0, delta_high=float("inf"))
-    predict = jax.jit(lambda x: model.apply(variables, x, train=False))
-    depth = predict(images)
-    views = jax.vmap(adapt.make_views, in_axes=(0, 0, 0, None))(
-        jax.random.split(jax.random.PRNGKey(5), len(images)), images, depth, cfg)
+    cfg = preset.adapt.replace(num_views=int(task.get("views", 4)), delta_low=-1.0, delta_high=float("inf"))
     b, n = len(images), cfg.num_views
-    view_depth = predict(views.images.reshape(b * n, height, width, 3)).reshape(b, n, height, width)
-    d_rep = jnp.repeat(depth[:, None], n, axis=1).reshape(b * n, height, width)
-    flat = lambda a: a.reshape((b * n,) + a.shape[2:])  # noqa: E731
-    vd, valid, rot, trans = flat(view_depth), flat(views.valid), flat(views.rotation), flat(views.translation)
-    full = height * width
     seeds = int(task.get("seeds", 4))
 
-    def make(m):
-        def total(d, v, key):
-            keys = jax.random.split(key, b * n)
-            c, nrm = jax.vmap(lambda k, a, bb, va, r, t: losses.chamfer_normal_loss(
-                k, a, bb, va, r, t, num_points=m, num_neighbors=cfg.num_neighbors, max_sq_dist=cfg.max_sq_dist,
-                chunk=min(cfg.knn_chunk, m)))(keys, d, v, valid, rot, trans)
-            return jnp.mean(c), jnp.mean(nrm)
+    def predict(params, x):
+        return model.apply({"params": params, "batch_stats": variables["batch_stats"]}, x, train=False)
 
-        def with_grads(d, v, key):
-            (c, nrm) = total(d, v, key)
-            g = jax.grad(lambda d, v: sum(total(d, v, key)), argnums=(0, 1))(d, v)
-            return c, nrm, jnp.concatenate([g[0].ravel(), g[1].ravel()])
+    depth0 = jax.jit(predict)(variables["params"], images)
+    views = jax.vmap(adapt.make_views, in_axes=(0, 0, 0, None))(
+        jax.random.split(jax.random.PRNGKey(5), b), images, depth0, cfg)
+    flat = lambda a: a.reshape((b * n,) + a.shape[2:])  # noqa: E731
+    view_images, valid, rot, trans = flat(views.images), flat(views.valid), flat(views.rotation), flat(views.translation)
 
-        return jax.jit(with_grads)
+    def terms(params, loss_fn, keys):
+        depth = predict(params, images)
+        d_rep = jnp.repeat(depth[:, None], n, axis=1).reshape(b * n, height, width)
+        vd = predict(params, view_images)
+        c, nrm = jax.vmap(loss_fn)(keys, d_rep, vd, valid, rot, trans)
+        return jnp.mean(c) + jnp.mean(nrm), (jnp.mean(c), jnp.mean(nrm))
 
-    ref_c, ref_n, ref_g = make(full)(d_rep, vd, jax.random.PRNGKey(0))
+    def flat_grad(g):
+        return jnp.concatenate([x.ravel() for x in jax.tree_util.tree_leaves(g)])
+
+    full_fn = lambda _, d, v, va, r, t: weighted_full_chamfer_normal(  # noqa: E731
+        d, v, va, r, t, num_neighbors=cfg.num_neighbors, max_sq_dist=cfg.max_sq_dist)
+    no_keys = jax.random.split(jax.random.PRNGKey(0), b * n)
+    (_, (ref_c, ref_n)), ref_g = jax.jit(jax.value_and_grad(lambda p: terms(p, full_fn, no_keys), has_aux=True))(
+        variables["params"])
+    ref_g = flat_grad(ref_g)
+    cosine = lambda g: float(jnp.vdot(g, ref_g) / jnp.sqrt(jnp.vdot(g, g) * jnp.vdot(ref_g, ref_g)))  # noqa: E731
+    full = height * width
     rows = []
-    for m in list(task.get("points", preset.subsample_points)):
-        fn = make(m)
-        cs, ns, cos = [], [], []
-        for s in range(seeds):
-            c, nrm, g = fn(d_rep, vd, jax.random.PRNGKey(10 + s))
+    for m in list(task.get("points", preset.subsample_points)) + [full]:
+        def sampled(params, key, m=m):
+            fn = lambda k, d, v, va, r, t: losses.chamfer_normal_loss(  # noqa: E731
+                k, d, v, va, r, t, num_points=m, num_neighbors=cfg.num_neighbors, max_sq_dist=cfg.max_sq_dist,
+                chunk=cfg.knn_chunk)
+            return terms(params, fn, jax.random.split(key, b * n))
+
+        grad_fn = jax.jit(jax.value_and_grad(sampled, has_aux=True))
+        cs, ns, cos, gsum = [], [], [], 0.0
+        for s in range(seeds if m < full else 1):
+            (_, (c, nrm)), g = grad_fn(variables["params"], jax.random.PRNGKey(10 + s))
+            g = flat_grad(g)
             cs.append(float(c))
             ns.append(float(nrm))
-            cos.append(float(jnp.vdot(g, ref_g) / jnp.sqrt(jnp.vdot(g, g) * jnp.vdot(ref_g, ref_g))))
+            cos.append(cosine(g))
+            gsum = gsum + g
         rows.append({"M": m, "chamfer_mean": float(np.mean(cs)), "chamfer_std": float(np.std(cs)),
                      "normal_mean": float(np.mean(ns)), "normal_std": float(np.std(ns)),
-                     "grad_cosine": float(np.mean(cos))})
+                     "grad_cosine": float(np.mean(cos)), "mean_grad_cosine": cosine(gsum)})
     return {"full_points": full, "chamfer_full": float(ref_c), "normal_full": float(ref_n), "rows": rows,
             "network": source, "data": data_source, "views": b * n, "seeds": seeds}
 
@@ -1207,7 +1267,7 @@ def render_step(results: Sequence[Mapping[str, Any]], preset: BenchPreset) -> st
                                   if r["method"] in ("ours", "tent") else "")
             rows.append([
                 name, _fmt_s(median), _fmt_s(median / max(r["samples"], 1)), f"{r['compile_s']:.1f} s",
-                _fmt_mb(r["peak_rss_mb"]), _fmt_mb(r["xla_memory"].get("temp_mb")),
+                _fmt_mb(r.get("step_peak_rss_mb", r["peak_rss_mb"])), _fmt_mb(r["xla_memory"].get("temp_mb")),
                 _work_text(r.get("required_work", [])), _fmt_s(req) if req else "—",
                 f"{median / req:.2f}" if req else "—",
             ])
@@ -1217,7 +1277,9 @@ def render_step(results: Sequence[Mapping[str, Any]], preset: BenchPreset) -> st
     text = (f"Batch B = {cfg.batch_size}, N_aug = {cfg.num_views}, M = {cfg.num_points} points per cloud, "
             f"kNN chunk {cfg.knn_chunk}; medians of {preset.repeats} calls after the first; network and step "
             f"timed interleaved in the same process. Samples per step: B·(1 + N_aug) for ours/tent/photometric, "
-            f"B otherwise. Peak RSS is the whole child process (JAX runtime, compiler, inputs).\n\n"
+            f"B otherwise. Peak RSS: of the child process after compiling and running the step (JAX runtime, "
+            f"compiler and inputs included), before anything else runs in it; XLA temp: the step's "
+            f"temporary buffers as XLA's buffer assignment sizes them.\n\n"
             + _table(header, rows))
     nets = [r for r in ok if r.get("network_s")]
     if nets:
@@ -1265,6 +1327,9 @@ def render_scaling(results, preset) -> str:
     text = ""
     for axis, label in (("B", "batch size B"), ("N", "N_aug")):
         sel = [r for r in ok if r.get("axis") == axis]
+        if axis == "N":  # the preset's own (B, N_aug) point, measured on the batch line
+            sel += [r for r in ok if r.get("axis") == "B" and r["B"] == preset.adapt.batch_size
+                    and r["N"] == preset.adapt.num_views]
         if not sel:
             continue
         sel.sort(key=lambda r: r[axis])
@@ -1310,18 +1375,26 @@ def render_subsample(results, preset) -> str:
     ok = [r for r in results if "error" not in r]
     text = ""
     for r in ok:
-        rows = [[row["M"], f"{row['chamfer_mean']:.5f} ± {row['chamfer_std']:.5f}",
-                 f"{100 * (row['chamfer_mean'] / r['chamfer_full'] - 1):+.1f} %",
-                 f"{row['normal_mean']:.5f} ± {row['normal_std']:.5f}",
-                 f"{100 * (row['normal_mean'] / r['normal_full'] - 1):+.1f} %", f"{row['grad_cosine']:.3f}"]
-                for row in r["rows"]]
-        rows.append([f"{r['full_points']} (full)", f"{r['chamfer_full']:.5f}", "0", f"{r['normal_full']:.5f}", "0", "1"])
-        text += (f"Chamfer (m²) and normal (m) losses with M points per cloud vs every pixel "
-                 f"({r['full_points']} points), mean ± std over {r['seeds']} subsampling keys, averaged over "
-                 f"{r['views']} synthetic views; network: {r['network']}; images: {r['data']}. "
-                 f"`grad cos`: cosine between the gradient (w.r.t. both depth maps) of the M-point loss and of "
-                 f"the full-resolution loss.\n\n" + _table(
-                     ["M", "Chamfer", "vs full", "normal", "vs full", "grad cos"], rows))
+        rows = []
+        for row in r["rows"]:
+            label = f"{row['M']} (every pixel once)" if row["M"] == r["full_points"] else row["M"]
+            rows.append([label, f"{row['chamfer_mean']:.5f} ± {row['chamfer_std']:.5f}",
+                         f"{100 * (row['chamfer_mean'] / r['chamfer_full'] - 1):+.1f} %",
+                         f"{row['normal_mean']:.5f} ± {row['normal_std']:.5f}",
+                         f"{100 * (row['normal_mean'] / r['normal_full'] - 1):+.1f} %",
+                         f"{row['grad_cosine']:.3f}", f"{row['mean_grad_cosine']:.3f}"])
+        rows.append(["full, solid-angle weighted (reference)", f"{r['chamfer_full']:.5f}", "0",
+                     f"{r['normal_full']:.5f}", "0", "1", "1"])
+        text += (f"Chamfer (m²) and normal (m) losses with M query points per view (references: every pixel) "
+                 f"against their full-resolution value, mean ± std over {r['seeds']} subsampling keys, "
+                 f"{r['views']} pose views of the network's own predictions; network: {r['network']}; images: "
+                 f"{r['data']}. The M-point losses draw queries ∝ cos(latitude), so the full-resolution value "
+                 f"they estimate is the solid-angle-weighted mean over every pixel "
+                 f"(`experiments.bench.weighted_full_chamfer_normal`); `num_points = H·W` instead averages "
+                 f"every pixel once (poles over-weighted). `grad cos`: cosine between the gradient w.r.t. the "
+                 f"network's parameters and the reference's — of one key, and of the mean over the keys.\n\n"
+                 + _table(["M", "Chamfer", "vs full", "normal", "vs full", "grad cos (1 key)",
+                           "grad cos (mean of keys)"], rows))
     return text + _errors(results)
 
 
@@ -1447,6 +1520,7 @@ XLA_VARIANTS = (
     ("baseline", "--xla_cpu_experimental_ynn_fusion_type="),
     ("baseline", "--xla_cpu_use_onednn=true --xla_cpu_experimental_onednn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"),
     ("baseline", "--xla_cpu_enable_fast_math=true"),
+    ("baseline", "--xla_cpu_prefer_vector_width=512"),
     ("bf16", ""),
     ("maxpool_shifted", ""),
 )
@@ -1514,9 +1588,13 @@ TITLES = {"step": "adapt_step per method, the network alone, overhead", "knn": "
 
 
 def run_section(section: str, preset: BenchPreset, methods: Sequence[str], *, repeats: Optional[int] = None,
-                timeout: Optional[float] = None, dump_dir: Optional[str] = None) -> List[Dict[str, Any]]:
+                timeout: Optional[float] = None, dump_dir: Optional[str] = None,
+                xla_flags: str = "") -> List[Dict[str, Any]]:
     results = []
     for index, (task, env) in enumerate(section_tasks(section, preset, methods, repeats)):
+        if xla_flags:
+            env = dict(env)
+            env["XLA_FLAGS"] = " ".join(f for f in (env.get("XLA_FLAGS", os.environ.get("XLA_FLAGS", "")), xla_flags) if f)
         if section == "xla" and dump_dir:
             task = {**task, "dump": str(Path(dump_dir) / f"variant{index}")}
         result = run_child(task, env=env or None, timeout=timeout or preset.timeout_s)
@@ -1564,6 +1642,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--no-write", action="store_true", help="print the tables, write nothing")
     parser.add_argument("--json", help="also write every raw result to this JSON file")
     parser.add_argument("--timeout", type=float, help="seconds per child measurement (default: the preset's)")
+    parser.add_argument("--xla-flags", default="", help="extra XLA_FLAGS for every measurement, e.g. "
+                        "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED")
     args = parser.parse_args(argv)
 
     presets = _bench_presets()
@@ -1595,7 +1675,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"[{section}]", flush=True)
         start = time.perf_counter()
         with tempfile.TemporaryDirectory(prefix="bench-") as dump:
-            results = run_section(section, preset, methods, repeats=args.repeats, timeout=args.timeout, dump_dir=dump)
+            results = run_section(section, preset, methods, repeats=args.repeats, timeout=args.timeout, dump_dir=dump,
+                                  xla_flags=args.xla_flags)
         raw[section] = results
         block = render_block(section, preset, results, command)
         blocks[f"{preset.name}:{section}"] = block

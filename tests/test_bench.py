@@ -277,7 +277,7 @@ def test_knn_ranking_ignores_garbage_in_invalid_references():
     assert valid[np.asarray(idx)].all()
 
 
-@pytest.mark.parametrize("height,width", [(16, 32), (24, 40)])  # 8×8 tiles; 8×8 and 8×8 (40 = 5 tiles)
+@pytest.mark.parametrize("height,width", [(16, 32), (24, 40)])  # 2×4 and 3×5 tiles of 8×8 pixels
 def test_grid_knn_equals_numpy_brute_force(height, width):
     # A room-like panorama cloud (a sphere of varying radius), some invalid pixels, queries
     # near the surface, far outside (every tile must be opened) and exactly on points.
