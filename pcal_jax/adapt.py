@@ -87,6 +87,10 @@ class AdaptConfig:
     num_neighbors: int = 15
     max_sq_dist: float = 0.5
     knn_chunk: int = 512
+    # A departure from the paper, off by default (see losses.chamfer_normal_loss): divide
+    # Chamfer by the clouds' mean squared range and normal by its root, so that shrinking
+    # every depth no longer lowers the losses.
+    scale_invariant_geometry: bool = False
     stretch_weight: float = 1.0
     chamfer_weight: float = 1.0
     normal_weight: float = 1.0

@@ -258,6 +258,11 @@ _GEOMETRY_ARGS = """      key: PRNG key of the point subsampling.
         loss toward smaller depths.
       max_sq_dist: pairs whose nearest squared distance is not below this (m²) are ignored.
       chunk: kNN query chunk size (memory O(chunk · references)).
+      scale_invariant: divide the Chamfer term by r² and the normal term by r, where r² is
+        the solid-angle-weighted mean squared range of D̂ and D_warp (with gradient). A
+        departure from the paper, off by default: in metric units, shrinking both
+        predictions by s scales the residual noise by s², so the plain losses reward a
+        smaller scene; normalised, only the view's metric translation depends on s.
 """
 
 
@@ -306,8 +311,16 @@ def _view_clouds(key, depth, view_depth, view_valid, rotation, translation, vali
     return x, x_valid, y, y_valid, s_pts, s_valid
 
 
+def _mean_sq_range(depth: Array, valid: Array) -> Array:
+    """Solid-angle-weighted mean of depth² over ``valid`` pixels of an (H, W) range map; ()."""
+    _, lat = sphere.pixel_lonlat(*depth.shape)
+    weight = jnp.where(valid, jnp.cos(lat), 0.0)
+    return jnp.sum(weight * jnp.square(depth)) / jnp.maximum(jnp.sum(weight), 1e-12)
+
+
 def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *, valid, num_points,
-                    num_neighbors, max_sq_dist, chunk, with_normal, reference_points=None):
+                    num_neighbors, max_sq_dist, chunk, with_normal, reference_points=None,
+                    scale_invariant=False):
     x, x_valid, y, y_valid, surface, surface_valid = _view_clouds(
         key, depth, view_depth, view_valid, rotation, translation, valid, num_points, reference_points
     )
@@ -322,6 +335,13 @@ def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *
     nearest = sq[:, 0]
     used = x_valid & (nearest < max_sq_dist)  # inf (no valid y) fails the test too
     cham = _masked_mean(nearest, used)
+    if scale_invariant:
+        # r² = mean squared range of both clouds, with gradient: scaling both predictions by s
+        # scales the residual noise by s and r by s, so only the (1/s − 1)·t term, set by the
+        # view's metric translation, depends on s — no reward for shrinking the scene.
+        scale_sq = 0.5 * (_mean_sq_range(depth, depth > 0) + _mean_sq_range(view_depth, view_valid & (view_depth > 0)))
+        scale_sq = jnp.maximum(scale_sq, 1e-6)
+        cham = cham / scale_sq
     if not with_normal:
         return cham, None
     normals = pointcloud.estimate_normals(x, num_neighbors, valid=x_valid, reference=surface,
@@ -331,7 +351,10 @@ def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *
     offsets = jnp.where(jnp.isfinite(sq)[..., None], neighbours - x[:, None, :], 0.0)
     plane_dist = jnp.abs(jnp.sum(normals[:, None, :] * offsets, axis=-1))
     pairs = (used & has_normal)[:, None] & jnp.isfinite(sq)
-    return cham, _masked_mean(plane_dist, pairs)
+    normal = _masked_mean(plane_dist, pairs)
+    if scale_invariant:
+        normal = normal / jnp.sqrt(scale_sq)
+    return cham, normal
 
 
 @_geometry_doc
@@ -348,6 +371,7 @@ def chamfer_loss(
     max_sq_dist: float = 0.5,
     reference_points: Optional[int] = None,
     chunk: int = 1024,
+    scale_invariant: bool = False,
 ) -> Array:
     """Chamfer loss (Eq. 2): ``mean_{x ∈ X'} min_{y ∈ Y} |x − y|²``.
 
@@ -365,7 +389,8 @@ def chamfer_loss(
     """
     cham, _ = _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, valid=valid,
                               num_points=num_points, num_neighbors=1, max_sq_dist=max_sq_dist, chunk=chunk,
-                              with_normal=False, reference_points=reference_points)
+                              with_normal=False, reference_points=reference_points,
+                              scale_invariant=scale_invariant)
     return cham
 
 
@@ -384,6 +409,7 @@ def normal_loss(
     max_sq_dist: float = 0.5,
     reference_points: Optional[int] = None,
     chunk: int = 1024,
+    scale_invariant: bool = False,
 ) -> Array:
     """Normal loss (Eq. 3): point-to-plane distance ``mean |n_x · (y_j − x)|``.
 
@@ -402,7 +428,8 @@ def normal_loss(
     """
     return chamfer_normal_loss(key, depth, view_depth, view_valid, rotation, translation, valid=valid,
                                num_points=num_points, num_neighbors=num_neighbors, max_sq_dist=max_sq_dist,
-                               chunk=chunk, reference_points=reference_points)[1]
+                               chunk=chunk, reference_points=reference_points,
+                               scale_invariant=scale_invariant)[1]
 
 
 @_geometry_doc
@@ -420,6 +447,7 @@ def chamfer_normal_loss(
     max_sq_dist: float = 0.5,
     reference_points: Optional[int] = None,
     chunk: int = 1024,
+    scale_invariant: bool = False,
 ) -> Tuple[Array, Array]:
     """Chamfer (Eq. 2) and normal (Eq. 3) losses sharing one subsampling and one kNN search.
 
@@ -436,7 +464,8 @@ def chamfer_normal_loss(
     """
     return _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, valid=valid,
                            num_points=num_points, num_neighbors=num_neighbors, max_sq_dist=max_sq_dist,
-                           chunk=chunk, with_normal=True, reference_points=reference_points)
+                           chunk=chunk, with_normal=True, reference_points=reference_points,
+                           scale_invariant=scale_invariant)
 
 
 # ---------------------------------------------------------------- consistency baselines

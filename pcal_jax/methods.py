@@ -117,7 +117,7 @@ def ours_objective(x: LossInputs) -> Tuple[Array, Dict[str, Array]]:
         return losses.chamfer_normal_loss(
             key, d, vd, valid, rotation, translation,
             num_points=cfg.num_points, num_neighbors=cfg.num_neighbors, max_sq_dist=cfg.max_sq_dist,
-            chunk=cfg.knn_chunk,
+            chunk=cfg.knn_chunk, scale_invariant=cfg.scale_invariant_geometry,
         )
 
     point_keys = jax.random.split(key_points, b * n).reshape(b, n, -1)

@@ -137,6 +137,51 @@ def test_single_losses_equal_the_shared_one(geometry, moved_room):
     assert float(other[0]) != float(both[0])  # the key drives the subsampling
 
 
+def _np_mean_sq_range(depth, valid):
+    lat = (0.5 - (np.arange(depth.shape[0]) + 0.5) / depth.shape[0]) * np.pi  # row centres
+    w = np.cos(lat)[:, None] * valid
+    return float((w * depth**2).sum() / w.sum())
+
+
+def test_scale_invariant_geometry_divides_by_the_mean_squared_range(moved_room):
+    depth, view_depth, R, t = moved_room
+    valid = jnp.ones((H, W), bool)
+    key = jax.random.PRNGKey(5)
+    fn = jax.jit(losses.chamfer_normal_loss, static_argnames=("num_points", "scale_invariant"))
+    plain = fn(key, depth * 1.1, view_depth, valid, R, t, num_points=512)
+    normed = fn(key, depth * 1.1, view_depth, valid, R, t, num_points=512, scale_invariant=True)
+    r2 = 0.5 * (_np_mean_sq_range(np.asarray(depth) * 1.1, np.ones((H, W))) +
+                _np_mean_sq_range(np.asarray(view_depth), np.ones((H, W))))
+    np.testing.assert_allclose(float(normed[0]), float(plain[0]) / r2, rtol=1e-5)
+    np.testing.assert_allclose(float(normed[1]), float(plain[1]) / np.sqrt(r2), rtol=1e-5)
+
+
+def test_scale_invariant_geometry_does_not_reward_shrinking_noisy_predictions(moved_room):
+    # Two noisy predictions of the same room seen from a pure rotation (t = 0): scaling both
+    # by s scales every distance by s. The metric losses then fall as s², the normalised ones
+    # do not change — so their derivative in s is zero where the metric one is positive.
+    depth, view_depth, R, _ = moved_room
+    rng = np.random.default_rng(0)
+    _, rotated = room(rotation=np.asarray(R))
+    noisy = jnp.asarray(np.asarray(depth) * (1 + 0.05 * rng.standard_normal((H, W))), jnp.float32)
+    noisy_view = jnp.asarray(np.asarray(rotated) * (1 + 0.05 * rng.standard_normal((H, W))), jnp.float32)
+    valid = jnp.ones((H, W), bool)
+    zero = jnp.zeros(3)
+    key = jax.random.PRNGKey(1)
+
+    def total(s, scale_invariant):
+        c, n = losses.chamfer_normal_loss(key, s * noisy, s * noisy_view, valid, R, zero, num_points=512,
+                                          scale_invariant=scale_invariant)
+        return c + n
+
+    d_plain = jax.jit(jax.grad(lambda s: total(s, False)))(1.0)
+    d_normed = jax.jit(jax.grad(lambda s: total(s, True)))(1.0)
+    assert float(d_plain) > 0.01, float(d_plain)
+    assert abs(float(d_normed)) < 1e-3 * float(d_plain), (float(d_normed), float(d_plain))
+    np.testing.assert_allclose(float(jax.jit(lambda: total(0.7, True))()), float(jax.jit(lambda: total(1.0, True))()),
+                               rtol=1e-4)
+
+
 def test_a_stretch_is_a_valid_view_transform(geometry):
     # A stretched panorama as the "synthetic view": R = diag(k, k, 1), t = 0, and the view
     # is the room scaled horizontally by k (rendered, not warped).
