@@ -8,7 +8,11 @@ and the sweep call. The run:
 * trains the UNet (``pcal_jax.model``) on ``source_train`` with an L1 loss on the valid
   ground-truth pixels, AdamW, linear warm-up then cosine decay, gradient clipping;
 * augments every sample in-graph with a random yaw (``jnp.roll`` by a random column count —
-  exact for an equirectangular panorama) and a random horizontal flip (``sphere.flip``);
+  exact for an equirectangular panorama), a random horizontal flip (``sphere.flip``) and,
+  with probability ``color_augment_prob``, a colour jitter (brightness, contrast,
+  saturation, per-channel gain, each ±``color_jitter``) — the usual recipe of 360° depth
+  networks (UniFuse/Pano3D-style ColorJitter). Without it the source network learns one
+  palette and every target style is an appearance shift first (BENCHMARKS.md);
 * validates on ``source_val`` every ``eval_every`` steps, and writes, atomically, the model
   checkpoint (``pcal_jax.checkpoint``) and the full training state (resumable: a run that
   is killed continues from its last checkpoint and ends bit-identical to an uninterrupted
@@ -56,6 +60,7 @@ __all__ = [
     "TrainState",
     "depth_loss",
     "augment",
+    "color_jitter",
     "train",
     "evaluate",
     "no_adaptation_table",
@@ -80,6 +85,8 @@ class TrainConfig:
       grad_clip: global gradient-norm clip.
       loss: ``"l1"`` or ``"berhu"`` on the valid (gt > 0) pixels.
       yaw_augment, flip_augment: random yaw roll / horizontal flip per sample.
+      color_augment_prob, color_jitter: probability of a colour jitter per sample, and its
+        strength (factors drawn in [1 − j, 1 + j]; see ``color_jitter``).
       eval_every: validate + checkpoint every this many steps (and at the end).
       log_every: training-loss records in the history every this many steps.
       eval_batch_size: images per evaluation call.
@@ -99,6 +106,8 @@ class TrainConfig:
     loss: str = "l1"
     yaw_augment: bool = True
     flip_augment: bool = True
+    color_augment_prob: float = 0.5
+    color_jitter: float = 0.2
     eval_every: int = 400
     log_every: int = 50
     eval_batch_size: int = 16
@@ -113,6 +122,9 @@ class TrainConfig:
         for name in ("steps", "batch_size", "eval_every", "log_every", "eval_batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0.0 <= self.color_augment_prob <= 1.0 or not 0.0 <= self.color_jitter < 1.0:
+            raise ValueError("TrainConfig.color_augment_prob must lie in [0, 1] and color_jitter in [0, 1), got "
+                             f"{self.color_augment_prob}, {self.color_jitter}")
         if self.warmup_steps < 0 or self.warmup_steps >= self.steps:
             raise ValueError(f"TrainConfig.warmup_steps must be in [0, steps), got {self.warmup_steps}")
 
@@ -179,6 +191,25 @@ def augment(image: jax.Array, depth: jax.Array, key: jax.Array, *, yaw: bool = T
     return image, depth
 
 
+def color_jitter(image: jax.Array, key: jax.Array, strength: float) -> jax.Array:
+    """Random brightness, contrast, saturation and per-channel gain of one image (H, W, 3) in [0, 1].
+
+    Each factor is drawn uniformly in [1 − strength, 1 + strength] (three independent
+    gains); contrast and saturation scale the distance to the image's / pixel's grey level
+    (Rec. 601 luma). Output clipped to [0, 1]. Geometry-free, so depth is unchanged.
+    """
+    k_b, k_c, k_s, k_g = jax.random.split(key, 4)
+    lo, hi = 1.0 - strength, 1.0 + strength
+    luma = jnp.asarray([0.299, 0.587, 0.114], image.dtype)
+    x = image * jax.random.uniform(k_b, (), minval=lo, maxval=hi)
+    grey = jnp.mean(x @ luma)
+    x = grey + (x - grey) * jax.random.uniform(k_c, (), minval=lo, maxval=hi)
+    pixel_grey = (x @ luma)[..., None]
+    x = pixel_grey + (x - pixel_grey) * jax.random.uniform(k_s, (), minval=lo, maxval=hi)
+    x = x * jax.random.uniform(k_g, (3,), minval=lo, maxval=hi)
+    return jnp.clip(x, 0.0, 1.0)
+
+
 def _decay_mask(params):
     # Weight decay on conv kernels only (rank 4); biases and BatchNorm affine stay undecayed.
     return jax.tree_util.tree_map(lambda x: x.ndim == 4, params)
@@ -206,6 +237,11 @@ def _train_step_fn(model_config: ModelConfig, config: TrainConfig):
         batch_images, batch_depths = jax.vmap(
             functools.partial(augment, yaw=config.yaw_augment, flip=config.flip_augment)
         )(images[indices], depths[indices], keys)
+        if config.color_augment_prob > 0:
+            color_keys = jax.vmap(lambda k: jax.random.split(jax.random.fold_in(k, 1)))(keys)
+            jittered = jax.vmap(lambda im, k: color_jitter(im, k, config.color_jitter))(batch_images, color_keys[:, 0])
+            apply = jax.vmap(lambda k: jax.random.bernoulli(k, config.color_augment_prob))(color_keys[:, 1])
+            batch_images = jnp.where(apply[:, None, None, None], jittered, batch_images)
 
         def loss_fn(params):
             pred, updates = model.apply({"params": params, "batch_stats": state.batch_stats}, batch_images,

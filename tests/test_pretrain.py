@@ -80,6 +80,27 @@ def test_augment_is_an_exact_roll_and_mirror_of_image_and_depth():
     chex.clear_trace_counter()
 
 
+def test_color_jitter_factors_stay_in_range_and_zero_strength_is_identity():
+    rng = np.random.default_rng(1)
+    image = jnp.asarray(rng.random((4, 8, 3)), jnp.float32)
+    jitter = jax.jit(P.color_jitter, static_argnums=2)
+    np.testing.assert_allclose(np.asarray(jitter(image, jax.random.key(0), 0.0)), np.asarray(image), atol=1e-6)
+    # A uniform grey image: contrast and saturation keep it; brightness b and gains g_c give
+    # 0.5 · b · g_c per channel, each factor in [0.8, 1.2].
+    grey = jnp.full((4, 8, 3), 0.5, jnp.float32)
+    outs = np.stack([np.asarray(jitter(grey, jax.random.key(s), 0.2)) for s in range(16)])
+    assert np.allclose(outs, outs[:, :1, :1, :], atol=1e-6)  # still uniform
+    per_channel = outs[:, 0, 0, :]
+    assert per_channel.min() >= 0.5 * 0.8 * 0.8 - 1e-6 and per_channel.max() <= 0.5 * 1.2 * 1.2 + 1e-6
+    assert np.ptp(per_channel[:, 0]) > 0.05 and np.abs(per_channel[:, 0] - per_channel[:, 1]).max() > 0.01
+    # Contrast: a two-level image keeps its mean grey and scales the gap by a factor in range.
+    two = jnp.concatenate([jnp.full((2, 8, 3), 0.3), jnp.full((2, 8, 3), 0.7)]).astype(jnp.float32)
+    out = np.asarray(jitter(two, jax.random.key(3), 0.2))
+    assert 0.0 <= out.min() and out.max() <= 1.0 and out[:2].mean() < out[2:].mean()
+    with pytest.raises(ValueError, match="color_jitter"):
+        P.TrainConfig(color_jitter=1.5)
+
+
 def test_batch_indices_are_epoch_permutations_and_pure():
     n, b = 10, 3
     first_epoch = np.concatenate([P._batch_indices(n, b, 0, s) for s in range(3)])
