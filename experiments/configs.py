@@ -65,7 +65,8 @@ def _smoke() -> SweepConfig:
     # Everything tiny: a minute end to end, exercised by the tests.
     return SweepConfig(
         preset="smoke", data="smoke", model="smoke", pretrain_preset="smoke",
-        adapt=AdaptConfig(num_views=2, num_points=128, knn_chunk=128, batch_size=2, learning_rate=1e-4),
+        adapt=AdaptConfig(num_views=2, num_points=128, knn_chunk=128, batch_size=2, learning_rate=1e-4,
+                          scale_invariant_geometry=True),
         methods=("no_adaptation", "bn_stats", "flip", "gt_training", "ours"),
         shifts=("dataset_shift", "gamma", "small_scene"),
         protocol_num_views=(("offline_5pct", 2), ("offline_10pct", 2)),
@@ -82,9 +83,15 @@ def _default() -> SweepConfig:
     #   "batch 4" counts samples of the augmented data set (11 N / 4 steps per scene of N
     #   images), ours counts images, so B = 4 would give only N / 4 steps (2 per scene, one
     #   half padding). B = 1 costs the same compute and takes N steps per scene.
+    # - scale_invariant_geometry=True (a departure from the paper, losses.chamfer_normal_loss):
+    #   the metric Chamfer/normal losses reward shrinking every depth (noise scales with the
+    #   scene), which doubled the in-domain MAE in 6 steps (0.116 -> 0.186); normalised by the
+    #   clouds' mean squared range the same 6 steps give 0.121, and on the validation scenes
+    #   ours went from better than no_adaptation on 3 / 10 online shifts to 9 / 10.
     return SweepConfig(
         preset="default", data="default", model="default", pretrain_preset="default",
-        adapt=AdaptConfig(num_views=10, num_points=1024, knn_chunk=512, batch_size=1, learning_rate=1e-4),
+        adapt=AdaptConfig(num_views=10, num_points=1024, knn_chunk=512, batch_size=1, learning_rate=1e-4,
+                          scale_invariant_geometry=True),
     )
 
 
