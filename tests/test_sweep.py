@@ -103,3 +103,20 @@ def test_dry_run_prints_the_plan(capsys):
     assert sweep.main(["--preset", "smoke", "--dry-run", "--methods", "ours", "--shifts", "gamma"]) == 0
     text = capsys.readouterr().out
     assert "online/gamma/ours/seed0" in text and "offline_5pct/dataset_shift/ours/seed0" in text and "estimated" in text
+
+
+def test_diagnose_traces_mae_and_scale_per_step(capsys):
+    from experiments import diagnose
+
+    frozen = "learning_rate=0.0"
+    out = diagnose.main(["--preset", "smoke", "--split", "source_val", "--images", "2", "--steps", "2",
+                         "--method", "gt_training", "--no-progress", "--variant", "", "--variant", frozen])
+    printed = capsys.readouterr().out
+    assert "ground-truth mean depth" in printed and "MAE / mean depth" in printed
+    moving, still = out[""], out[frozen]
+    assert len(moving["mae"]) == len(moving["mean_depth"]) == 3 and len(moving["loss"]) == 2
+    # A zero learning rate: Adam's update is exactly zero, so nothing moves.
+    assert still["mae"] == [still["mae"][0]] * 3 and still["mean_depth"] == [still["mean_depth"][0]] * 3
+    assert moving["mae"][0] == still["mae"][0] and moving["mae"][2] != moving["mae"][0]
+    with pytest.raises(SystemExit, match="unknown split"):
+        diagnose.main(["--preset", "smoke", "--split", "nowhere", "--no-progress"])

@@ -1,0 +1,150 @@
+"""``python -m experiments.diagnose``: follow one scene's MAE and depth scale step by step.
+
+The sweep reports where a method ends; this shows how it gets there, which is what finds a
+biased loss (BENCHMARKS.md: the metric Chamfer/normal losses shrink every depth, the
+scale-invariant ones inflate small rooms). For each ``--variant`` (``AdaptConfig`` overrides
+on top of the preset's) it takes the first ``--images`` panoramas of scene ``--scene``,
+runs ``--steps`` adaptation steps of ``--method`` on that one batch, and prints after each
+step the MAE and the mean predicted depth on those images' valid ground-truth pixels, next to
+the ground truth's mean::
+
+    python -m experiments.diagnose --split source_val \\
+        --variant "" --variant "scale_invariant_geometry=False"
+    python -m experiments.diagnose --shift small_scene --validation --steps 10
+
+``--split`` takes a split as it is (``source_val`` = in domain); ``--shift`` applies a domain
+shift (``pcal_jax.shifts``) to the target splits. ``--validation`` uses the held-out target
+scenes of ``experiments.sweep --validation``. Nothing is written; ``main`` returns the numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Dict, List, Optional, Sequence
+
+import numpy as np
+
+__all__ = ["main", "trace_variant"]
+
+
+def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, depths: np.ndarray, *,
+                  steps: int, seed: int = 0) -> Dict[str, List[float]]:
+    """MAE and mean predicted depth before and after each of ``steps`` steps on one batch.
+
+    Args:
+      runner: an ``experiments.sweep.Runner`` (model, source variables, predict).
+      adapt_config: the ``AdaptConfig`` of this variant.
+      images: (B, H, W, 3) float32; depths: (B, H, W) ground truth (0 = invalid).
+
+    Returns:
+      ``{"mae": [steps + 1], "mean_depth": [steps + 1], "loss": [steps], ...logs}``.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from pcal_jax import adapt, metrics
+    from pcal_jax.methods import get_method
+
+    method = get_method(method_name)
+    config = adapt_config.replace(batch_size=len(images))
+    state = adapt.init_state(method, runner.variables, config)
+    step = adapt.make_adapt_step(method, runner.model, config)
+    batch = {"images": jnp.asarray(images), "weights": jnp.ones(len(images), jnp.float32)}
+    if "depths" in method.requires:
+        batch["depths"] = jnp.asarray(depths)
+    if "source_images" in method.requires or "source_depths" in method.requires:
+        source = runner.splits["source_train"]  # the UDA baselines' source pairs, fixed for the trace
+        pick = np.random.default_rng(seed).integers(0, len(source.images), size=len(images))
+        batch["source_images"], batch["source_depths"] = jnp.asarray(source.images[pick]), jnp.asarray(source.depths[pick])
+    valid = depths > 0
+    trace: Dict[str, List[float]] = {"mae": [], "mean_depth": []}
+
+    def record(current):
+        pred = np.asarray(runner.predict(current, batch["images"]))
+        trace["mae"].append(metrics.aggregate(metrics.batch_depth_metrics(pred, depths))["MAE"])
+        trace["mean_depth"].append(float(pred[valid].mean()))
+
+    record(state)
+    for i in range(steps):
+        state, logs = step(state, batch, jax.random.PRNGKey(seed * 100003 + i))
+        for name, value in logs.items():
+            trace.setdefault(name, []).append(float(value))
+        record(state)
+    return trace
+
+
+def _scene_batch(split, scene: int, num_images: int):
+    scene_ids = np.unique(split.scene_ids)
+    if not 0 <= scene < len(scene_ids):
+        raise SystemExit(f"error: --scene {scene} out of range: the split has {len(scene_ids)} scenes")
+    index = np.flatnonzero(split.scene_ids == scene_ids[scene])[:num_images]
+    return split.images[index], split.depths[index]
+
+
+def _parse_variant(text: str) -> List[str]:
+    return [item.strip() for item in text.split(";") if item.strip()]
+
+
+def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m experiments.diagnose", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="default", help="sweep preset (default: default)")
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--split", help="a split as it is, e.g. source_val (in domain), target, large, small")
+    where.add_argument("--shift", help="a domain shift applied to the target splits (default: dataset_shift)")
+    parser.add_argument("--validation", action="store_true", help="held-out target scenes (data seed + 1000)")
+    parser.add_argument("--method", default="ours")
+    parser.add_argument("--scene", type=int, default=0, help="scene index within the split (default 0)")
+    parser.add_argument("--images", type=int, default=4, help="panoramas of the scene in the batch (default 4)")
+    parser.add_argument("--steps", type=int, default=6)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--variant", action="append",
+                        help='AdaptConfig overrides "FIELD=VALUE;FIELD=VALUE" on top of the preset (repeatable; '
+                             '"" = the preset as it is, the default)')
+    parser.add_argument("--no-progress", action="store_true")
+    return parser.parse_args(argv)
+
+
+def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, List[float]]]:
+    import tempfile
+    from pathlib import Path
+
+    from experiments import sweep
+    from experiments.configs import get_config
+    from pcal_jax.methods import METHODS
+
+    args = parse_args(argv)
+    if args.method not in METHODS:
+        raise SystemExit(f"error: unknown method {args.method!r}; valid: {', '.join(METHODS)}")
+    if args.steps < 1 or args.images < 1:
+        raise SystemExit("error: --steps and --images must be >= 1")
+    config = get_config(args.preset)
+    variants = args.variant if args.variant else [""]
+    adapt_configs = [sweep._apply_overrides(config.adapt, _parse_variant(v)) for v in variants]
+    runner = sweep.Runner(config, Path(tempfile.gettempdir()), progress=not args.no_progress,
+                          validation=args.validation)
+    if args.split is not None:
+        if args.split not in runner.splits:
+            raise SystemExit(f"error: unknown split {args.split!r}; valid: {', '.join(sorted(runner.splits))}")
+        split, where = runner.splits[args.split], f"split {args.split}"
+    else:
+        shift = args.shift or "dataset_shift"
+        split, where = runner.shifted(shift, args.seed), f"shift {shift}"
+    images, depths = _scene_batch(split, args.scene, args.images)
+    print(f"{args.method} on {where}{' (validation scenes)' if args.validation else ''}, scene {args.scene}, "
+          f"{len(images)} images, {args.steps} steps; ground-truth mean depth {depths[depths > 0].mean():.3f} m")
+    print("after step:      " + " ".join(f"{i:>11d}" for i in range(args.steps + 1)))
+    results = {}
+    for text, adapt_config in zip(variants, adapt_configs):
+        trace = trace_variant(runner, args.method, adapt_config, images, depths, steps=args.steps, seed=args.seed)
+        results[text] = trace
+        cells = " ".join(f"{m:5.3f}/{d:5.2f}" for m, d in zip(trace["mae"], trace["mean_depth"]))
+        print(f"{(text or '(preset)')}\n  MAE / mean depth {cells}")
+        logs = {k: v[0] for k, v in trace.items() if k not in ("mae", "mean_depth")}
+        print("  first step's logs: " + ", ".join(f"{k} {v:.4g}" for k, v in sorted(logs.items())))
+    return results
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
+    sys.exit(0)
