@@ -4,3 +4,24 @@ Scripts are thin: ``main`` parses flags and calls a testable function (``train``
 ``run_sweep``, ...). Process-wide settings (the persistent compilation cache) are made in
 the scripts, never in the ``pcal_jax`` library.
 """
+
+import os
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def enable_compilation_cache(min_compile_time_s: float = 1.0) -> Path:
+    """Turn on JAX's persistent compilation cache for this process; returns its folder.
+
+    ``$PCAL_JAX_CACHE`` if set, else ``<repo>/.cache/jax`` (beside the data cache, whose own
+    variable is ``$PCAL_CACHE``). Repeat runs then skip the XLA compiles that cost most of a
+    short sweep on a 2-core CPU.
+    """
+    import jax
+
+    cache = Path(os.environ.get("PCAL_JAX_CACHE", REPO_ROOT / ".cache" / "jax"))
+    cache.mkdir(parents=True, exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(cache))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
+    return cache

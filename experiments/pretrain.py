@@ -49,6 +49,7 @@ import numpy as np
 import optax
 from flax import serialization
 
+from experiments import REPO_ROOT, enable_compilation_cache
 from pcal_jax import checkpoint as ckpt_lib
 from pcal_jax import io, sphere
 from pcal_jax.metrics import aggregate, batch_depth_metrics, format_table
@@ -69,7 +70,6 @@ __all__ = [
     "main",
 ]
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -541,14 +541,6 @@ def run(config: TrainConfig, out_dir: str | Path, *, preset: str, progress: bool
     return written
 
 
-def _enable_compilation_cache() -> None:
-    # Process-wide: the script's choice, never the library's.
-    cache = REPO_ROOT / ".cache" / "jax"
-    cache.mkdir(parents=True, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-
-
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """Flags -> namespace with ``preset``, ``config`` (TrainConfig), ``out``, ``ship``, ``progress``."""
     parser = argparse.ArgumentParser(prog="python -m experiments.pretrain", description=__doc__.split("\n\n")[0])
@@ -613,7 +605,7 @@ def evaluate_checkpoint(weights: Path, out_dir: Path, *, preset: str, dataset: s
 
 def main(argv: Sequence[str] | None = None) -> Dict[str, Any]:
     args = parse_args(argv)
-    _enable_compilation_cache()
+    enable_compilation_cache()
     if args.weights is not None:
         return evaluate_checkpoint(args.weights, args.out, preset=args.preset, dataset=args.dataset,
                                    data_root=args.data_root, data_split=args.data_split, progress=args.progress)

@@ -29,9 +29,10 @@ from typing import Dict, List, NamedTuple, Optional, Sequence
 
 import numpy as np
 
+from experiments import REPO_ROOT, enable_compilation_cache
 from experiments.configs import OFFLINE_SHIFT, SweepConfig, get_config
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = REPO_ROOT
 VALIDATION_SEED_OFFSET = 1000  # --validation draws target scenes from data seed + this
 
 
@@ -358,7 +359,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"estimated wall time: ~{estimate_seconds(cells, config) / 60:.1f} min (excluding data build and pretraining)")
         return 0
 
-    _enable_compilation_cache()
+    enable_compilation_cache()
     from experiments import report
     from pcal_jax import io
 
@@ -414,15 +415,6 @@ def _apply_overrides(adapt_config, assignments: Sequence[str]):
         except (ValueError, SyntaxError):
             changes[name] = text
     return adapt_config.replace(**changes) if changes else adapt_config
-
-
-def _enable_compilation_cache() -> None:
-    """JAX's persistent compilation cache under .cache/jax (repeat sweeps skip XLA compiles)."""
-    import jax
-
-    cache = Path(os.environ.get("PCAL_CACHE", REPO / ".cache")) / "jax"
-    jax.config.update("jax_compilation_cache_dir", str(cache))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 
 
 if __name__ == "__main__":
