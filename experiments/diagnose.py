@@ -12,6 +12,10 @@ the ground truth's mean::
         --variant "" --variant "scale_invariant_geometry=False"
     python -m experiments.diagnose --shift small_scene --validation --steps 10
 
+``--scale-gap`` instead prints, for the source network on every shift, how much of its error
+is one global scale per image: the MAE as it is, after scaling each prediction by the median
+ratio ground truth / prediction (the scale oracle), and the median of that ratio.
+
 ``--split`` takes a split as it is (``source_val`` = in domain); ``--shift`` applies a domain
 shift (``pcal_jax.shifts``) to the target splits. ``--validation`` uses the held-out target
 scenes of ``experiments.sweep --validation``. Nothing is written; ``main`` returns the numbers.
@@ -25,7 +29,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["main", "trace_variant"]
+__all__ = ["main", "trace_variant", "scale_gap"]
 
 
 def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, depths: np.ndarray, *,
@@ -74,6 +78,33 @@ def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, de
     return trace
 
 
+def scale_gap(runner, split) -> Dict[str, float]:
+    """The source network's MAE on ``split`` as it is and with a per-image scale oracle.
+
+    Returns ``{"MAE", "MAE_scaled", "median_ratio"}``: the oracle multiplies each prediction
+    by the median over valid pixels of gt / prediction; ``median_ratio`` is the median of
+    those factors over the images (> 1: the network under-estimates depth).
+    """
+    import jax
+
+    from pcal_jax import metrics
+
+    forward = jax.jit(lambda variables, images: runner.model.apply(variables, images, train=False))
+    preds, ratios = [], []
+    for start in range(0, len(split.images), 16):
+        preds.append(np.asarray(forward(runner.variables, split.images[start:start + 16])))
+    pred = np.concatenate(preds)
+    scaled = np.empty_like(pred)
+    for i, (p, g) in enumerate(zip(pred, split.depths)):
+        ok = (g > 0) & (p > 0)
+        ratio = float(np.median(g[ok] / p[ok])) if ok.any() else 1.0
+        ratios.append(ratio)
+        scaled[i] = p * ratio
+    mae = metrics.aggregate(metrics.batch_depth_metrics(pred, split.depths))["MAE"]
+    mae_scaled = metrics.aggregate(metrics.batch_depth_metrics(scaled, split.depths))["MAE"]
+    return {"MAE": mae, "MAE_scaled": mae_scaled, "median_ratio": float(np.median(ratios))}
+
+
 def _scene_batch(split, scene: int, num_images: int):
     scene_ids = np.unique(split.scene_ids)
     if not 0 <= scene < len(scene_ids):
@@ -101,6 +132,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     parser.add_argument("--variant", action="append",
                         help='AdaptConfig overrides "FIELD=VALUE;FIELD=VALUE" on top of the preset (repeatable; '
                              '"" = the preset as it is, the default)')
+    parser.add_argument("--scale-gap", action="store_true",
+                        help="print the source network's MAE with and without a per-image scale oracle, per shift")
     parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
 
@@ -123,6 +156,17 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, List[float
     adapt_configs = [sweep._apply_overrides(config.adapt, _parse_variant(v)) for v in variants]
     runner = sweep.Runner(config, Path(tempfile.gettempdir()), progress=not args.no_progress,
                           validation=args.validation)
+    if args.scale_gap:
+        from experiments.configs import ONLINE_SHIFTS
+
+        where = [("source_val", runner.splits["source_val"])] + [(s, runner.shifted(s, args.seed)) for s in ONLINE_SHIFTS]
+        print("split / shift      MAE   MAE, scale oracle   median gt/pred")
+        gaps = {}
+        for name, split in where:
+            gaps[name] = scale_gap(runner, split)
+            g = gaps[name]
+            print(f"{name:16s} {g['MAE']:6.3f}   {g['MAE_scaled']:6.3f}              {g['median_ratio']:6.3f}")
+        return gaps
     if args.split is not None:
         if args.split not in runner.splits:
             raise SystemExit(f"error: unknown split {args.split!r}; valid: {', '.join(sorted(runner.splits))}")

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from experiments import sweep
@@ -120,3 +121,21 @@ def test_diagnose_traces_mae_and_scale_per_step(capsys):
     assert moving["mae"][0] == still["mae"][0] and moving["mae"][2] != moving["mae"][0]
     with pytest.raises(SystemExit, match="unknown split"):
         diagnose.main(["--preset", "smoke", "--split", "nowhere", "--no-progress"])
+
+
+def test_scale_gap_recovers_a_known_global_scale():
+    from types import SimpleNamespace
+
+    from experiments import diagnose
+
+    rng = np.random.default_rng(0)
+    depths = rng.uniform(1.0, 4.0, (3, 8, 16)).astype(np.float32)
+    depths[:, 0, :3] = 0  # some invalid pixels
+    images = np.repeat((depths / 10.0)[..., None], 3, axis=-1)
+    # A "network" that reads depth off the image and under-estimates it by 2x.
+    model = SimpleNamespace(apply=lambda variables, x, train: x[..., 0] * 10.0 * variables["scale"])
+    runner = SimpleNamespace(model=model, variables={"scale": 0.5})
+    gap = diagnose.scale_gap(runner, SimpleNamespace(images=images, depths=depths))
+    valid = depths > 0
+    np.testing.assert_allclose(gap["MAE"], np.abs(0.5 * depths - depths)[valid].mean(), rtol=1e-5)
+    assert gap["MAE_scaled"] < 1e-5 and abs(gap["median_ratio"] - 2.0) < 1e-5
