@@ -95,6 +95,8 @@ class BenchPreset:
     devices: device counts of the devices section.
     network_batches: batch sizes of the xla section.
     torch_batches: batch sizes of the torch section.
+    step_compiler_options: XLA options of the steps (the paper preset: the memory-minimising
+      scheduler, ``adapt.MEMORY_OPTIMIZED_SCHEDULER`` — same values, ≈ 1.1 GB less XLA temp).
     """
 
     name: str
@@ -111,6 +113,9 @@ class BenchPreset:
     network_batches: Tuple[int, ...]
     torch_batches: Tuple[int, ...]
     timeout_s: int
+    # XLA options the steps are compiled with (``adapt.make_adapt_step(compiler_options=...)``),
+    # as (name, value) pairs; empty: XLA's defaults.
+    step_compiler_options: Tuple[Tuple[str, str], ...] = ()
 
 
 ALL_METHODS = ("no_adaptation", "bn_stats", "tent", "flip", "mask", "photometric", "pseudo_label",
@@ -119,6 +124,7 @@ ALL_METHODS = ("no_adaptation", "bn_stats", "tent", "flip", "mask", "photometric
 
 def _bench_presets() -> Dict[str, BenchPreset]:
     from experiments.configs import get_config
+    from pcal_jax.adapt import MEMORY_OPTIMIZED_SCHEDULER
 
     default_adapt = get_config("default").adapt
     # The issue's paper setting: batch 4, one synthetic view shared by Chamfer and normal
@@ -139,7 +145,8 @@ def _bench_presets() -> Dict[str, BenchPreset]:
                              knn_points=(1024, 4096, 16384), knn_clouds=4,
                              subsample_points=(1024, 4096, 16384),
                              scaling_batches=(1, 4), scaling_views=(1,), devices=(1, 2),
-                             network_batches=(1,), torch_batches=(1, 4), timeout_s=3600),
+                             network_batches=(1,), torch_batches=(1, 4), timeout_s=3600,
+                             step_compiler_options=tuple(MEMORY_OPTIMIZED_SCHEDULER.items())),
     }
 
 
@@ -546,11 +553,12 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
               for br in branches}
     rss_setup = peak_rss_mb()
 
-    step = adapt.make_adapt_step(method, model, config)
+    options = dict(task.get("compiler_options", preset.step_compiler_options))
+    step = adapt.make_adapt_step(method, model, config, compiler_options=options or None)
     first_state = states[branches[0]]
     compiled, compile_s = _compile(step, first_state, batch, key)
     out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "M": config.num_points,
-                           "resolution": [height, width], "compile_s": compile_s,
+                           "resolution": [height, width], "compile_s": compile_s, "compiler_options": options,
                            "xla_memory": _xla_memory(compiled), "rss_after_setup_mb": rss_setup,
                            "rss_after_compile_mb": peak_rss_mb()}
     logs = {}
@@ -1279,8 +1287,8 @@ def render_step(results: Sequence[Mapping[str, Any]], preset: BenchPreset) -> st
             f"timed interleaved in the same process. Samples per step: B·(1 + N_aug) for ours/tent/photometric, "
             f"B otherwise. Peak RSS: of the child process after compiling and running the step (JAX runtime, "
             f"compiler and inputs included), before anything else runs in it; XLA temp: the step's "
-            f"temporary buffers as XLA's buffer assignment sizes them.\n\n"
-            + _table(header, rows))
+            f"temporary buffers as XLA's buffer assignment sizes them."
+            + _options_note(ok) + "\n\n" + _table(header, rows))
     nets = [r for r in ok if r.get("network_s")]
     if nets:
         seen: Dict[str, float] = {}
@@ -1301,6 +1309,15 @@ def render_step(results: Sequence[Mapping[str, Any]], preset: BenchPreset) -> st
     return text + _errors(results)
 
 
+def _options_note(results: Sequence[Mapping[str, Any]]) -> str:
+    """' Steps compiled with XLA options ...' when any step was (``compiler_options``)."""
+    used = sorted({json.dumps(r.get("compiler_options") or {}, sort_keys=True) for r in results} - {"{}"})
+    if not used:
+        return ""
+    text = "; ".join(", ".join(f"`{k}={v}`" for k, v in json.loads(u).items()) for u in used)
+    return f" Steps compiled with the XLA options {text} (`adapt.make_adapt_step(compiler_options=...)`)."
+
+
 def render_knn(results, preset) -> str:
     ok = [r for r in results if "error" not in r]
     text = ""
@@ -1315,7 +1332,8 @@ def render_knn(results, preset) -> str:
                  f"{r['chunk']}. `M × M`: brute-force top-{r['k']} of M random queries among M random points. "
                  f"`M × {h}·{w}`: M queries among every pixel of a rendered {h}×{w} panorama's forward-splatted "
                  f"view (the losses' dense references), brute force vs the tile-pruned grid search (same "
-                 f"neighbours). `Chamfer + normal`: `losses.chamfer_normal_loss` with M queries, value and "
+                 f"neighbours; `pointcloud._select_neighbours_grid`: each query opens the 4 tiles of smallest "
+                 f"bound, the few whose search is not then provably done finish in compact batches). `Chamfer + normal`: `losses.chamfer_normal_loss` with M queries, value and "
                  f"gradient w.r.t. both depth maps (two dense searches, PCA normals).\n\n" + _table(
                      ["M", "kNN M × M", f"kNN M × {h * w} brute", f"kNN M × {h * w} grid", "grid speed-up",
                       "Chamfer + normal fwd+bwd"], rows))
@@ -1520,6 +1538,11 @@ XLA_VARIANTS = (
     ("baseline", "--xla_cpu_experimental_ynn_fusion_type="),
     ("baseline", "--xla_cpu_use_onednn=true --xla_cpu_experimental_onednn_fusion_type=LIBRARY_FUSION_TYPE_INDIVIDUAL_CONVOLUTION"),
     ("baseline", "--xla_cpu_enable_fast_math=true"),
+    # Fast math that keeps the IEEE semantics the step relies on (inf distances of invalid
+    # references, NaN detection of the non-finite-update skip).
+    ("baseline", "--xla_cpu_enable_fast_math=true --xla_cpu_fast_math_honor_nans=true "
+                 "--xla_cpu_fast_math_honor_infs=true --xla_cpu_fast_math_honor_division=true "
+                 "--xla_cpu_fast_math_honor_functions=true"),
     ("baseline", "--xla_cpu_prefer_vector_width=512"),
     ("bf16", ""),
     ("maxpool_shifted", ""),

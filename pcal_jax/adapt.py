@@ -285,7 +285,8 @@ def make_predict(model) -> Callable:
     return predict
 
 
-def make_adapt_step(method, model, config: AdaptConfig) -> Callable:
+def make_adapt_step(method, model, config: AdaptConfig, *, compiler_options: Optional[Mapping[str, Any]] = None
+                    ) -> Callable:
     """Compile ``method`` into ``step(state, batch, key) -> (state, logs)``.
 
     ``batch`` is a dict of arrays: ``images`` (B, H, W, 3) and ``weights`` (B,) (0 for the
@@ -293,6 +294,10 @@ def make_adapt_step(method, model, config: AdaptConfig) -> Callable:
     ground truth, ``source_images`` / ``source_depths`` source-domain pairs. ``logs`` holds
     scalar ``loss``, ``skipped`` (1 if this update was skipped as non-finite) and the
     method's own terms.
+
+    ``compiler_options``: XLA options for compiling this step alone (``jax.jit``'s), e.g.
+    ``MEMORY_OPTIMIZED_SCHEDULER`` (same values; at the paper preset ≈ 1.1 GB less temporary
+    memory, ``python -m experiments.bench --preset paper --sections step``). None: XLA's defaults.
     """
     from pcal_jax.methods import LossInputs  # methods imports adapt's config; avoid a cycle
 
@@ -351,7 +356,12 @@ def make_adapt_step(method, model, config: AdaptConfig) -> Callable:
         logs["skipped"] = (~ok).astype(jnp.int32)
         return new_state, logs
 
-    return jax.jit(step)
+    return jax.jit(step, compiler_options=dict(compiler_options) if compiler_options else None)
+
+
+# ``make_adapt_step(..., compiler_options=MEMORY_OPTIMIZED_SCHEDULER)``: XLA's memory-minimising
+# scheduler on CPU, for this step only (the same program, ordered to keep fewer buffers alive).
+MEMORY_OPTIMIZED_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
 
 
 def _bn_statistics_update(forward, state: AdaptState, images: Array, flax_momentum: float, config: AdaptConfig):

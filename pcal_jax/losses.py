@@ -329,7 +329,8 @@ def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *
         raise ValueError(f"num_neighbors={k} exceeds the {y.shape[0]} reference points")
     # Dense references are whole panoramas (row-major H × W clouds): the kNN then prunes by
     # pixel tiles instead of scoring every pixel (same neighbours; pointcloud.knn's ref_grid),
-    # ≈ 3× faster at 64 × 128 and ≈ 10× at 256 × 512; below ~4 k pixels brute force is cheaper.
+    # ≈ 9× faster than brute force at 64 × 128 with M = 1024 (BENCHMARKS.md, knn block); below
+    # ~4 k pixels brute force is cheaper.
     grid = depth.shape if reference_points is None and depth.size >= 4096 else None
     sq, idx = pointcloud.knn(x, y, k, ref_valid=y_valid, chunk=chunk, ref_grid=grid)
     nearest = sq[:, 0]
@@ -349,7 +350,9 @@ def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *
     has_normal = jnp.any(normals != 0, axis=-1)
     neighbours = y[jnp.maximum(idx, 0)]  # (M, k, 3); empty slots masked below
     offsets = jnp.where(jnp.isfinite(sq)[..., None], neighbours - x[:, None, :], 0.0)
-    plane_dist = jnp.abs(jnp.sum(normals[:, None, :] * offsets, axis=-1))
+    # By component: a reduce over the size-3 axis becomes a batched GEMM of 3-vectors on CPU
+    # (pointcloud._dot3), several times slower forward and backward.
+    plane_dist = jnp.abs(pointcloud._dot3(normals[:, None, :], offsets))
     pairs = (used & has_normal)[:, None] & jnp.isfinite(sq)
     normal = _masked_mean(plane_dist, pairs)
     if scale_invariant:

@@ -16,6 +16,7 @@ the norm of a difference).
 
 from __future__ import annotations
 
+import math
 from typing import Optional, Tuple
 
 import jax
@@ -42,6 +43,21 @@ def _check_mask(name: str, mask: Optional[Array], size: int) -> Array:
     if mask.dtype != jnp.bool_:
         raise TypeError(f"{name} must be a boolean mask, got dtype {mask.dtype}")
     return mask
+
+
+def _dot3(a: Array, b: Array) -> Array:
+    """``Σ_i a[..., i] b[..., i]`` over a last axis of size 3, written out by component.
+
+    ``jnp.sum(a * b, -1)``, ``einsum`` and ``@`` on such tiny axes become batched dots that
+    XLA's CPU backend hands to a GEMM library (YNNPACK) one 3-vector at a time; the written-out
+    form fuses into plain loops: 3-7× faster forward and backward at the losses' shapes.
+    """
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1] + a[..., 2] * b[..., 2]
+
+
+def _matvec3(m: Array, x: Array) -> Array:
+    """``m @ x`` for a (3, 3) matrix and a (3,) vector, by component (see ``_dot3``)."""
+    return m[:, 0] * x[0] + m[:, 1] * x[1] + m[:, 2] * x[2]
 
 
 def subsample(
@@ -141,18 +157,30 @@ def _select_neighbours(query: Array, ref: Array, ref_valid: Array, k: int, chunk
     return idx.reshape(num_chunks * chunk, k)[:num_query]
 
 
-# Grid references: tiles of at most 8 × 8 pixels, tiles opened per search round, and how many
-# tiles are ordered up front by one top_k.
-_TILE = 8
+# Grid references: tiles opened in the first round, tiles per later round, and the share of a
+# block's queries served per pass of the (rare) later rounds.
+_FIRST_TILES = 4
 _TILES_PER_ROUND = 4
-_ORDERED_TILES = 32
+_STRAGGLER_SHARE = 0.125
+
+
+def _tile_edge(height: int, width: int) -> int:
+    """Tile edge (pixels) for an H × W grid: 8, or larger (a power of two) so that there are
+    at most ≈ 512 tiles — 8 at 64×128 and 128×256, 16 at 256×512 (each query scores every
+    tile's bound, so the tile count sets the fixed cost per query, the tile size the cost of
+    a round)."""
+    edge = 8
+    while height * width // (edge * edge) > 512:
+        edge *= 2
+    return edge
 
 
 def _grid_tiles(height: int, width: int) -> np.ndarray:
-    """Flat row-major indices (G, P) of the tiles of an H × W grid (8 × 8, or the largest
-    power-of-two divisor of H resp. W below 8)."""
-    th = next(t for t in (_TILE, 8, 4, 2, 1) if t <= _TILE and height % t == 0)
-    tw = next(t for t in (_TILE, 8, 4, 2, 1) if t <= _TILE and width % t == 0)
+    """Flat row-major indices (G, P) of the tiles of an H × W grid (``_tile_edge`` squared, or
+    the largest power-of-two divisor of H resp. W below it)."""
+    edge = _tile_edge(height, width)
+    th = next(t for t in (edge, 16, 8, 4, 2, 1) if t <= edge and height % t == 0)
+    tw = next(t for t in (edge, 16, 8, 4, 2, 1) if t <= edge and width % t == 0)
     rows = np.arange(height).reshape(height // th, th)
     cols = np.arange(width).reshape(width // tw, tw)
     flat = rows[:, None, :, None] * width + cols[None, :, None, :]  # (H/th, W/tw, th, tw)
@@ -164,16 +192,23 @@ def _select_neighbours_grid(query: Array, ref: Array, ref_valid: Array, k: int, 
     """Exact k nearest valid references of a *grid* cloud (an H × W panorama's points, row major).
 
     Neighbouring pixels are neighbouring points (away from depth edges), so the grid is cut
-    into 8 × 8-pixel tiles with a bounding box each; the squared distance from a query to a
-    box is a lower bound for every point in it. A query opens tiles in order of that bound,
-    4 per round, merging their points into its current k best, and stops when the next
-    unopened tile's bound is not below its k-th distance: no point left can be nearer, so
-    the result is the brute-force one (ties aside), without ever forming the Q × N score
-    matrix. On panoramas 3 tiles are enough at the median and 5 at the 90th percentile
-    (more near the poles and at depth edges), so one round usually ends the search. The
-    order of the first 32 tiles comes from one ``top_k``; later tiles (rare) from a
-    ``top_k`` per round. Candidate distances are the exact ``Σ (q − r)²`` (more accurate
-    than the brute force's expansion, which cancels at long range).
+    into square tiles (``_tile_edge``) with a bounding box each; the squared distance from a
+    query to a box is a lower bound for every point in it. Each query opens its 4 tiles of
+    smallest bound (one ``top_k`` of 5 over the bounds) and keeps the k nearest of their
+    points; when the 5th bound is not below its k-th distance no point left can be nearer,
+    so the result is the brute-force one (ties aside), without ever forming the Q × N score
+    matrix. On panoramas that ends the search for ≈ 92 % of the queries (64×128 views); the
+    others — near the poles, at depth edges — are gathered into a compact batch
+    (``_STRAGGLER_SHARE`` of the block at a time) that opens 4 more tiles per round until the
+    same test passes, so they do not make every query run another round. Candidate
+    distances are the exact ``Σ (q − r)²`` (more accurate than the brute force's expansion,
+    which cancels at long range).
+
+    Why it is fast on CPU: XLA's ``TopK`` costs per replacement of its running k best, so
+    candidates come tile by tile in order of bound (nearest tile first) and the tile points
+    are gathered from a tile-major copy of the cloud (contiguous slices, not one index per
+    point). ≈ 2.5× faster than the previous ordered-rounds search at 64×128, ≈ 4× at 256×512
+    (``python -m experiments.bench --sections knn``).
 
     Returns ``(idx (Q, k), found (Q, k) bool)``; ``found`` is False for empty slots.
     """
@@ -181,60 +216,37 @@ def _select_neighbours_grid(query: Array, ref: Array, ref_valid: Array, k: int, 
     ref = jax.lax.stop_gradient(ref)
     tiles = jnp.asarray(_grid_tiles(*grid))  # (G, P)
     num_tiles, per_tile = tiles.shape
-    tile_ok = ref_valid[tiles]
+    ref_t = ref[tiles]  # (G, P, 3): tile-major copy, so a tile gathers as one contiguous slice
+    ok_t = ref_valid[tiles]
     # Boxes of the valid points; a tile without any gets lo = +inf, hi = -inf: bound +inf.
-    lo = jnp.min(jnp.where(tile_ok[..., None], ref[tiles], jnp.inf), axis=1).T  # (3, G)
-    hi = jnp.max(jnp.where(tile_ok[..., None], ref[tiles], -jnp.inf), axis=1).T
+    lo = jnp.min(jnp.where(ok_t[..., None], ref_t, jnp.inf), axis=1).T  # (3, G)
+    hi = jnp.max(jnp.where(ok_t[..., None], ref_t, -jnp.inf), axis=1).T
+    first = min(_FIRST_TILES, num_tiles)
     per_round = min(_TILES_PER_ROUND, num_tiles)
-    ordered = min(_ORDERED_TILES, num_tiles) // per_round * per_round
     margin = 1.0 + 1e-5  # keeps float rounding of a bound from ending a search early
 
-    def sq_dist(q, points):  # (C, 3), (C, T, 3) -> (C, T); per coordinate: fused elementwise code
-        return sum((q[:, None, i] - points[..., i]) ** 2 for i in range(3))
-
-    def merge(q, best, picked, fresh):
-        """The k best of the current ``best`` and the points of the ``picked`` tiles (C, T)."""
-        best_d, best_i, best_ok = best
-        c, t = picked.shape
-        cand = tiles[picked].reshape(c, t * per_tile)
-        cand_ok = ref_valid[cand] & jnp.repeat(fresh, per_tile, axis=1)
-        d = jnp.where(cand_ok, sq_dist(q, ref[cand]), jnp.inf)
-        neg_d, pos = jax.lax.top_k(-jnp.concatenate([best_d, d], axis=1), k)
-        best_i = jnp.take_along_axis(jnp.concatenate([best_i, cand], axis=1), pos, axis=1)
-        best_ok = jnp.take_along_axis(jnp.concatenate([best_ok, cand_ok], axis=1), pos, axis=1)
-        return -neg_d, best_i, best_ok
-
-    def block(q: Array) -> Tuple[Array, Array]:  # (C, 3) -> (C, k), (C, k)
-        c = q.shape[0]
+    def bounds(q: Array) -> Array:  # (C, 3) -> (C, G) squared distances to the boxes
         gap = [jnp.maximum(jnp.maximum(lo[i][None] - q[:, i, None], q[:, i, None] - hi[i][None]), 0.0)
                for i in range(3)]
-        bound = gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2]  # (C, G)
-        neg, order = jax.lax.top_k(-bound, ordered)  # the nearest tiles, by bound
-        # The barrier keeps XLA from folding the slices below into the top_k's own slice: with
-        # two slices of one sort it no longer recognises a top-k and sorts every row in full.
-        order, neg = jax.lax.optimization_barrier((order, neg))
-        order_bound = -neg
-        empty = (jnp.full((c, k), jnp.inf, q.dtype), jnp.zeros((c, k), jnp.int32), jnp.zeros((c, k), bool))
-        best = merge(q, empty, order[:, :per_round], jnp.isfinite(order_bound[:, :per_round]))
+        return gap[0] * gap[0] + gap[1] * gap[1] + gap[2] * gap[2]
 
-        def more_ordered(state):
-            r, best = state
-            nxt = jax.lax.dynamic_slice_in_dim(order_bound, r * per_round, 1, axis=1)[:, 0]
-            return (r * per_round < ordered) & jnp.any(nxt < best[0][:, -1] * margin)
+    def merge(q, best, picked, fresh):
+        """The k best of the current ``best`` (None: empty) and the points of the ``picked`` tiles (C, T)."""
+        c, t = picked.shape
+        pts = ref_t[picked].reshape(c, t * per_tile, 3)
+        ok = (ok_t[picked] & fresh[..., None]).reshape(c, t * per_tile)
+        ids = tiles[picked].reshape(c, t * per_tile)
+        d = jnp.where(ok, sum((q[:, None, i] - pts[..., i]) ** 2 for i in range(3)), jnp.inf)
+        if best is not None:  # the current best first: TopK then rarely replaces an entry
+            d = jnp.concatenate([best[0], d], axis=1)
+            ids = jnp.concatenate([best[1], ids], axis=1)
+            ok = jnp.concatenate([best[2], ok], axis=1)
+        neg_d, pos = jax.lax.top_k(-d, k)
+        return -neg_d, jnp.take_along_axis(ids, pos, axis=1), jnp.take_along_axis(ok, pos, axis=1)
 
-        def next_ordered(state):
-            r, best = state
-            picked = jax.lax.dynamic_slice_in_dim(order, r * per_round, per_round, axis=1)
-            fresh = jnp.isfinite(jax.lax.dynamic_slice_in_dim(order_bound, r * per_round, per_round, axis=1))
-            return r + 1, merge(q, best, picked, fresh)
-
-        # Later rounds of the ordered tiles (zero iterations when every query is done).
-        _, best = jax.lax.while_loop(more_ordered, next_ordered, (jnp.ones((), jnp.int32), best))
-        if ordered == num_tiles:
-            return best[1], best[2]
-        # Beyond the ordered tiles (rare): the nearest unopened tiles by a top_k per round.
-        rows = jnp.arange(c)[:, None]
-        bound = bound.at[rows, order].set(jnp.inf)
+    def finish(q, bound, best):
+        """Rounds of the nearest unopened tiles (``bound`` is +inf for opened ones) until done."""
+        rows = jnp.arange(q.shape[0])[:, None]
 
         def more(state):
             bound, best = state
@@ -246,13 +258,45 @@ def _select_neighbours_grid(query: Array, ref: Array, ref_valid: Array, k: int, 
             return bound.at[rows, picked].set(jnp.inf), merge(q, best, picked, jnp.isfinite(neg))
 
         # Terminates: every round opens a tile, and with all opened every bound is +inf.
-        _, best = jax.lax.while_loop(more, another_round, (bound, best))
+        return jax.lax.while_loop(more, another_round, (bound, best))[1]
+
+    def block(q: Array) -> Tuple[Array, Array]:  # (C, 3) -> (C, k), (C, k)
+        c = q.shape[0]
+        take = min(first + 1, num_tiles)
+        neg, order = jax.lax.top_k(-bounds(q), take)
+        # The barrier keeps XLA from folding the slices below into the top_k's own slice: with
+        # two slices of one sort it no longer recognises a top-k and sorts every row in full.
+        neg, order = jax.lax.optimization_barrier((neg, order))
+        picked = order[:, :first]
+        best = merge(q, None, picked, jnp.isfinite(neg[:, :first]))
+        if take == first:  # every tile opened
+            return best[1], best[2]
+        need = -neg[:, first] < best[0][:, -1] * margin
+        cap = max(1, min(c, int(math.ceil(c * _STRAGGLER_SHARE))))
+
+        def pending(state):
+            return jnp.any(state[0])
+
+        def serve(state):
+            """Finish the search of up to ``cap`` queries still in need (a compact batch)."""
+            need, best = state
+            sel = jnp.nonzero(need, size=cap, fill_value=c)[0]
+            live = sel < c
+            sel_c = jnp.minimum(sel, c - 1)
+            qs = q[sel_c]
+            bound = bounds(qs).at[jnp.arange(cap)[:, None], picked[sel_c]].set(jnp.inf)
+            bound = jnp.where(live[:, None], bound, jnp.inf)  # padding slots open nothing
+            sub = finish(qs, bound, tuple(x[sel_c] for x in best))
+            target = jnp.where(live, sel, c)  # out of range for padding: dropped
+            best = tuple(x.at[target].set(y, mode="drop") for x, y in zip(best, sub))
+            return need.at[target].set(False, mode="drop"), best
+
+        _, best = jax.lax.while_loop(pending, serve, (need, best))
         return best[1], best[2]
 
     num_query = query.shape[0]
-    # ``chunk`` bounds memory at chunk × N for the brute force; a block here holds only
-    # chunk × (G + k + 4·P) values, so the same memory allows proportionally more queries.
-    chunk = max(chunk, chunk * ref.shape[0] // (num_tiles + k + per_round * per_tile))
+    # A block of ``chunk`` queries holds chunk × (G + k + 4·P) values (P points per tile) —
+    # far below the brute force's chunk × N, so the same ``chunk`` bounds memory here too.
     if num_query <= chunk:
         return block(query)
     num_chunks = -(-num_query // chunk)
@@ -311,7 +355,7 @@ def knn(
         idx = _select_neighbours(query, ref, ref_valid, k, chunk)
         found = ref_valid[idx]
     diff = query[:, None, :] - ref[idx]
-    sq = jnp.sum(diff * diff, axis=-1)
+    sq = _dot3(diff, diff)
     return jnp.where(found, sq, jnp.inf), jnp.where(found, idx, -1).astype(jnp.int32)
 
 
@@ -397,7 +441,7 @@ def _cross_null_vector(m: Array) -> Tuple[Array, Array]:
     the vector is arbitrary (e_x) when all products vanish.
     """
     crosses = jnp.stack([jnp.cross(m[0], m[1]), jnp.cross(m[0], m[2]), jnp.cross(m[1], m[2])])
-    size = jnp.sum(crosses * crosses, axis=-1)
+    size = _dot3(crosses, crosses)
     best = crosses[jnp.argmax(size)]
     best_size = jnp.max(size)
     ok = best_size > 0
@@ -457,16 +501,17 @@ def _eigh_3x3(cov: Array) -> Tuple[Array, Array]:
     u, _ = _cross_null_vector(a - lam_first * jnp.eye(3, dtype=a.dtype))
     u = jnp.where(spread, u, jnp.array([0.0, 0.0, 1.0], a.dtype))
     e1, e2 = _orthonormal_complement(u)
-    t00, t01, t11 = e1 @ a @ e1, e1 @ a @ e2, e2 @ a @ e2
+    a_e1, a_e2 = _matvec3(a, e1), _matvec3(a, e2)
+    t00, t01, t11 = _dot3(e1, a_e1), _dot3(e1, a_e2), _dot3(e2, a_e2)
     theta = 0.5 * jnp.arctan2(2.0 * t01, t00 - t11)  # diagonalises [[t00, t01], [t01, t11]]
     c, s = jnp.cos(theta), jnp.sin(theta)
     w_a, w_b = c * e1 + s * e2, c * e2 - s * e1
-    mu_a, mu_b = w_a @ a @ w_a, w_b @ a @ w_b
+    mu_a, mu_b = _dot3(w_a, _matvec3(a, w_a)), _dot3(w_b, _matvec3(a, w_b))
     low, high = jnp.where(mu_a <= mu_b, 1.0, 0.0), jnp.where(mu_a <= mu_b, 0.0, 1.0)
     w_low, w_high = low * w_a + high * w_b, high * w_a + low * w_b
     v = jnp.where(max_first, jnp.stack([w_low, w_high, u], axis=1), jnp.stack([u, w_low, w_high], axis=1))
     # Rayleigh quotients of the unscaled matrix: exact eigenvalues of the returned vectors.
-    w = jnp.einsum("ij,ik,kj->j", v, cov, v)
+    w = jnp.stack([_dot3(v[:, j], _matvec3(cov, v[:, j])) for j in range(3)])
     return w, v
 
 
@@ -491,8 +536,10 @@ def _eigenvector_derivative(w: Array, v: Array, dcov: Array) -> Array:
     gaps = w[1:] - w[0]  # >= 0
     # A gap below float noise of the spectrum's scale is a degeneracy: no defined direction.
     ok = gaps > 1e-6 * (jnp.abs(w).sum() + 1e-30)
-    coef = (v[:, 1:].T @ dsym @ v0) / jnp.where(ok, -gaps, 1.0)
-    return v[:, 1:] @ jnp.where(ok, coef, 0.0)
+    d_v0 = _matvec3(dsym, v0)
+    coef = jnp.stack([_dot3(v[:, 1], d_v0), _dot3(v[:, 2], d_v0)]) / jnp.where(ok, -gaps, 1.0)
+    coef = jnp.where(ok, coef, 0.0)
+    return v[:, 1] * coef[0] + v[:, 2] * coef[1]
 
 
 def estimate_normals(
@@ -545,12 +592,14 @@ def estimate_normals(
     neighbours = jnp.where(found, reference[jnp.maximum(idx, 0)], 0.0)  # (N, k, 3)
     centroid = jnp.sum(neighbours, axis=1) / jnp.maximum(count, 1)
     centred = jnp.where(found, neighbours - centroid[:, None, :], 0.0)
-    cov = jnp.einsum("nki,nkj->nij", centred, centred) / jnp.maximum(count, 1)[..., None]
+    # (N, 3, 3) by component (``_dot3``: an einsum here is a batched GEMM of 3 × k matrices).
+    cov = jnp.stack([jnp.stack([jnp.sum(centred[..., i] * centred[..., j], axis=1) for j in range(3)], -1)
+                     for i in range(3)], -2) / jnp.maximum(count, 1)[..., None]
     defined = valid & (count[:, 0] >= 3)
     # Undefined points may have a zero or rank-1 covariance; the guarded derivative keeps
     # that finite, and their output is replaced by 0 below. Closed form, not LAPACK's eigh:
     # same normals, ≈ 25× faster on CPU (``_eigh_3x3``).
     normals = jax.vmap(_smallest_eigenvector_3x3)(cov)
-    facing_away = jnp.sum(normals * points, axis=-1, keepdims=True) > 0
+    facing_away = _dot3(normals, points)[:, None] > 0
     normals = jnp.where(facing_away, -normals, normals)
     return jnp.where(defined[:, None], normals, 0.0)

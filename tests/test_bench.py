@@ -277,7 +277,8 @@ def test_knn_ranking_ignores_garbage_in_invalid_references():
     assert valid[np.asarray(idx)].all()
 
 
-@pytest.mark.parametrize("height,width", [(16, 32), (24, 40)])  # 2×4 and 3×5 tiles of 8×8 pixels
+# 2×4 and 3×5 tiles of 8×8 pixels; 8×20 tiles of 16×16 (the edge grows with the grid, _tile_edge).
+@pytest.mark.parametrize("height,width", [(16, 32), (24, 40), (128, 320)])
 def test_grid_knn_equals_numpy_brute_force(height, width):
     # A room-like panorama cloud (a sphere of varying radius), some invalid pixels, queries
     # near the surface, far outside (every tile must be opened) and exactly on points.
@@ -311,6 +312,7 @@ def test_grid_knn_equals_numpy_brute_force(height, width):
     assert (np.asarray(idx)[:, 3:] == -1).all() and set(np.asarray(idx)[:, :3].ravel()) == {5, 77, 300}
     with pytest.raises(ValueError, match="ref_grid"):
         pointcloud.knn(jnp.asarray(query), jnp.asarray(cloud), 3, ref_grid=(height, width + 1))
+    assert pointcloud._tile_edge(height, width) == (16 if height * width > 512 * 64 else 8)
 
 
 def test_shifted_max_pool_equals_the_model_pool():
