@@ -87,7 +87,7 @@ def _default() -> SweepConfig:
     #   the metric Chamfer/normal losses reward shrinking every depth (noise scales with the
     #   scene), which doubled the in-domain MAE in 6 steps (0.116 -> 0.186); normalised by the
     #   clouds' mean squared range the same 6 steps give 0.121, and on the validation scenes
-    #   ours went from better than no_adaptation on 3 / 10 online shifts to 9 / 10.
+    #   ours went from better than no_adaptation on 3 of 6 compared shifts to 9 of 10.
     return SweepConfig(
         preset="default", data="default", model="default", pretrain_preset="default",
         adapt=AdaptConfig(num_views=10, num_points=1024, knn_chunk=512, batch_size=1, learning_rate=1e-4,
