@@ -45,7 +45,6 @@ def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, de
       ``{"mae": [steps + 1], "mean_depth": [steps + 1], "loss": [steps], ...logs}``.
     """
     import jax
-    import jax.numpy as jnp
 
     from pcal_jax import adapt, metrics
     from pcal_jax.methods import get_method
@@ -54,13 +53,11 @@ def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, de
     config = adapt_config.replace(batch_size=len(images))
     state = adapt.init_state(method, runner.variables, config)
     step = adapt.make_adapt_step(method, runner.model, config)
-    batch = {"images": jnp.asarray(images), "weights": jnp.ones(len(images), jnp.float32)}
-    if "depths" in method.requires:
-        batch["depths"] = jnp.asarray(depths)
-    if "source_images" in method.requires or "source_depths" in method.requires:
-        source = runner.splits["source_train"]  # the UDA baselines' source pairs, fixed for the trace
-        pick = np.random.default_rng(seed).integers(0, len(source.images), size=len(images))
-        batch["source_images"], batch["source_depths"] = jnp.asarray(source.images[pick]), jnp.asarray(source.depths[pick])
+    source = runner.splits.get("source_train")  # the UDA baselines' source pairs, fixed for the trace
+    batch = adapt.method_batch(images, np.ones(len(images), np.float32), method.requires, depths=depths,
+                               source_images=None if source is None else source.images,
+                               source_depths=None if source is None else source.depths,
+                               rng=np.random.default_rng(seed))
     valid = depths > 0
     trace: Dict[str, List[float]] = {"mae": [], "mean_depth": []}
 
@@ -85,14 +82,13 @@ def scale_gap(runner, split) -> Dict[str, float]:
     by the median over valid pixels of gt / prediction; ``median_ratio`` is the median of
     those factors over the images (> 1: the network under-estimates depth).
     """
-    import jax
+    from pcal_jax import adapt, metrics
+    from pcal_jax.methods import get_method
 
-    from pcal_jax import metrics
-
-    forward = jax.jit(lambda variables, images: runner.model.apply(variables, images, train=False))
+    source = adapt.init_state(get_method("no_adaptation"), runner.variables, adapt.AdaptConfig())
     preds, ratios = [], []
-    for start in range(0, len(split.images), 16):
-        preds.append(np.asarray(forward(runner.variables, split.images[start:start + 16])))
+    for start in range(0, len(split.images), 16):  # runner.predict: compiled once per batch shape
+        preds.append(np.asarray(runner.predict(source, split.images[start:start + 16])))
     pred = np.concatenate(preds)
     scaled = np.empty_like(pred)
     for i, (p, g) in enumerate(zip(pred, split.depths)):

@@ -32,7 +32,6 @@ import numpy as np
 from experiments import REPO_ROOT, enable_compilation_cache
 from experiments.configs import OFFLINE_SHIFT, SweepConfig, get_config
 
-REPO = REPO_ROOT
 VALIDATION_SEED_OFFSET = 1000  # --validation draws target scenes from data seed + this
 
 
@@ -136,9 +135,9 @@ def read_cells(path: Path) -> Dict[str, dict]:
 def code_version() -> str:
     """git commit of the repo (``+dirty`` with local changes), or the package version."""
     try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True, timeout=10)
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True, timeout=10)
         if commit.returncode == 0:
-            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+            dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO_ROOT,
                                    capture_output=True, text=True, timeout=10).stdout.strip()
             return commit.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
@@ -349,7 +348,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if args.weights is not None and not args.weights.exists():
         raise SystemExit(f"error: --weights {args.weights}: no such file")
     suffix = ("-validation" if args.validation else "") + ("" if args.dataset == "embedded" else f"-{args.dataset}")
-    out = Path(args.out) if args.out else REPO / "results" / (config.preset + suffix)
+    out = Path(args.out) if args.out else REPO_ROOT / "results" / (config.preset + suffix)
     cells = plan_cells(config)
 
     if args.dry_run:

@@ -462,6 +462,25 @@ class ProtocolResult(NamedTuple):
     state: AdaptState
 
 
+def method_batch(images: np.ndarray, weights: np.ndarray, requires: Sequence[str], *,
+                 depths: Optional[np.ndarray] = None, source_images: Optional[np.ndarray] = None,
+                 source_depths: Optional[np.ndarray] = None,
+                 rng: Optional[np.random.Generator] = None) -> Dict[str, Array]:
+    """A step's batch: ``images`` (B, H, W, 3) and ``weights`` (B,), plus only what ``requires`` names.
+
+    ``depths`` (B, H, W) is the batch's ground truth; for the UDA baselines, B source pairs
+    are drawn from the pool ``source_images`` / ``source_depths`` with ``rng``.
+    """
+    batch = {"images": jnp.asarray(images), "weights": jnp.asarray(weights)}
+    if "depths" in requires:
+        batch["depths"] = jnp.asarray(depths)
+    if "source_images" in requires or "source_depths" in requires:
+        pick = rng.integers(0, len(source_images), size=len(images))
+        batch["source_images"] = jnp.asarray(source_images[pick])
+        batch["source_depths"] = jnp.asarray(source_depths[pick])
+    return batch
+
+
 def run_protocol(
     step: Callable,
     predict: Callable,
@@ -516,13 +535,8 @@ def run_protocol(
                     for j, (i, w) in enumerate(zip(idx, weights)):
                         if w > 0 and i not in streamed:
                             streamed[int(i)] = before[j]
-                batch = {"images": jnp.asarray(images[idx]), "weights": jnp.asarray(weights)}
-                if "depths" in requires:
-                    batch["depths"] = jnp.asarray(depths[idx])
-                if "source_images" in requires or "source_depths" in requires:
-                    pick = rng.integers(0, len(source_images), size=config.batch_size)
-                    batch["source_images"] = jnp.asarray(source_images[pick])
-                    batch["source_depths"] = jnp.asarray(source_depths[pick])
+                batch = method_batch(images[idx], weights, requires, depths=None if depths is None else depths[idx],
+                                     source_images=source_images, source_depths=source_depths, rng=rng)
                 state, step_logs = step(state, batch, jax.random.fold_in(base_key, done))
                 logs.append({k: float(v) for k, v in step_logs.items()})
                 done += 1

@@ -133,8 +133,11 @@ def test_scale_gap_recovers_a_known_global_scale():
     depths[:, 0, :3] = 0  # some invalid pixels
     images = np.repeat((depths / 10.0)[..., None], 3, axis=-1)
     # A "network" that reads depth off the image and under-estimates it by 2x.
-    model = SimpleNamespace(apply=lambda variables, x, train: x[..., 0] * 10.0 * variables["scale"])
-    runner = SimpleNamespace(model=model, variables={"scale": 0.5})
+    from pcal_jax import adapt
+
+    model = SimpleNamespace(apply=lambda variables, x, train: x[..., 0] * 10.0 * variables["params"]["scale"])
+    runner = SimpleNamespace(variables={"params": {"scale": np.float32(0.5)}, "batch_stats": {}},
+                             predict=adapt.make_predict(model))
     gap = diagnose.scale_gap(runner, SimpleNamespace(images=images, depths=depths))
     valid = depths > 0
     np.testing.assert_allclose(gap["MAE"], np.abs(0.5 * depths - depths)[valid].mean(), rtol=1e-5)
