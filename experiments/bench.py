@@ -710,30 +710,19 @@ def weighted_full_chamfer_normal(depth, view_depth, view_valid, rotation, transl
     """
     import jax.numpy as jnp
 
-    from pcal_jax import pointcloud, sphere, warp
+    from pcal_jax import losses, sphere
 
+    # Every pixel of D̂ is a query, weighted by its solid angle; the losses' own per-view
+    # terms and D̂-frame normals (one code path, so this reference follows any change of the loss).
     height, width = depth.shape
     _, lat = sphere.pixel_lonlat(height, width)
-    weight = jnp.cos(lat).reshape(-1)
-    src = warp.transform_points(sphere.depth_to_points(depth).reshape(-1, 3), rotation, translation)
-    src_ok = (depth > 0).reshape(-1)
-    view = sphere.depth_to_points(view_depth).reshape(-1, 3)
-    view_ok = (view_valid & (view_depth > 0)).reshape(-1)
-    grid = (height, width)
-    sq, idx = pointcloud.knn(src, view, num_neighbors, ref_valid=view_ok, ref_grid=grid)
-    nearest = sq[:, 0]
-    used = src_ok & (nearest < max_sq_dist)
-    w_used = jnp.where(used, weight, 0.0)
-    chamfer = jnp.sum(w_used * jnp.where(used, nearest, 0.0)) / jnp.maximum(jnp.sum(w_used), 1e-12)
-    normals = pointcloud.estimate_normals(src, num_neighbors, valid=src_ok, reference=src, reference_valid=src_ok,
-                                          reference_grid=grid)
-    has_normal = jnp.any(normals != 0, axis=-1)
-    offsets = jnp.where(jnp.isfinite(sq)[..., None], view[jnp.maximum(idx, 0)] - src[:, None, :], 0.0)
-    plane = jnp.abs(jnp.sum(normals[:, None, :] * offsets, axis=-1))
-    pairs = (used & has_normal)[:, None] & jnp.isfinite(sq)
-    w_pairs = jnp.where(pairs, weight[:, None], 0.0)
-    normal = jnp.sum(w_pairs * jnp.where(pairs, plane, 0.0)) / jnp.maximum(jnp.sum(w_pairs), 1e-12)
-    return chamfer, normal
+    points = sphere.depth_to_points(depth).reshape(-1, 3)
+    ok = (depth > 0).reshape(-1)
+    normals = losses._source_normals(points, ok, points, ok, num_neighbors=num_neighbors, chunk=1024,
+                                     grid=(height, width))
+    return losses._view_terms(points, ok, normals, None, depth, view_depth, view_valid, rotation, translation,
+                              num_neighbors=num_neighbors, max_sq_dist=max_sq_dist, chunk=1024,
+                              reference_points=None, scale_invariant=False, query_weights=jnp.cos(lat).reshape(-1))
 
 
 def task_subsample(task: Mapping[str, Any]) -> Dict[str, Any]:

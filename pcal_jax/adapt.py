@@ -91,6 +91,10 @@ class AdaptConfig:
     # Chamfer by the clouds' mean squared range and normal by its root, so that shrinking
     # every depth no longer lowers the losses.
     scale_invariant_geometry: bool = False
+    # A departure from the paper, off by default (see losses.view_scale_ratio): divide each
+    # view's prediction by its median ratio to the warped D̂ before Chamfer/normal, so the
+    # network's scale bias on resampled view images does not move every depth.
+    align_view_scale: bool = False
     stretch_weight: float = 1.0
     chamfer_weight: float = 1.0
     normal_weight: float = 1.0

@@ -41,6 +41,8 @@ __all__ = [
     "chamfer_loss",
     "normal_loss",
     "chamfer_normal_loss",
+    "chamfer_normal_loss_views",
+    "view_scale_ratio",
     "flip_loss",
     "drop_patches",
     "mask_loss",
@@ -132,6 +134,13 @@ def masked_rmse(pred: Array, target: Array, valid: Array) -> Array:
 def _masked_mean(values: Array, mask: Array) -> Array:
     total = jnp.sum(jnp.where(mask, values, 0.0))
     return total / jnp.maximum(jnp.sum(mask), 1).astype(total.dtype)
+
+
+def _weighted_masked_mean(values: Array, mask: Array, weights: Array) -> Array:
+    """``Σ w·v / Σ w`` over ``mask`` (0 when nothing is in it); unit weights give ``_masked_mean``."""
+    w = jnp.where(mask, weights, 0.0)
+    total = jnp.sum(w)
+    return jnp.sum(w * jnp.where(mask, values, 0.0)) / jnp.where(total > 0, total, 1.0)
 
 
 # ------------------------------------------------------------------------ stretch (Eq. 1)
@@ -271,18 +280,17 @@ def _geometry_doc(fn):
     return fn
 
 
-def _view_clouds(key, depth, view_depth, view_valid, rotation, translation, valid, num_points, reference_points):
-    """The clouds of Eqs. 2–3, all in the view camera's frame.
+def _source_clouds(key, depth, valid, num_points, reference_points):
+    """D̂'s side of Eqs. 2–3, in D̂'s own camera frame (shared by every view of the image).
 
-    Returns ``(x, x_valid)``: M points of D̂ drawn by solid angle and moved by ``Rᵀ (p − t)``
-    (the queries); ``(y, y_valid)``: the view's cloud (all valid pixels when
-    ``reference_points`` is None, else that many drawn by solid angle); ``(s, s_valid)``: the
-    moved D̂ cloud the query normals are estimated from (same density rule as y).
+    Returns ``(p, p_valid)``: M points of D̂ drawn by solid angle (the queries, before the
+    view transform); ``(s, s_valid)``: the D̂ cloud the query normals are estimated from
+    (every valid pixel when ``reference_points`` is None, else that many drawn by solid angle);
+    and the key of the view's own subsampling. kNN neighbourhoods and PCA normals are
+    unchanged by a rigid motion, so the normals computed here, rotated by Rᵀ, are the moved
+    cloud's (up to their sign, which the point-to-plane distance ignores).
     """
     _check_depth("depth", depth)
-    _check_depth("view_depth", view_depth, depth.shape)
-    _check_mask("view_valid", view_valid, depth.shape)
-    _check_pose(rotation, translation)
     if valid is None:
         valid = depth > 0
     else:
@@ -290,25 +298,40 @@ def _view_clouds(key, depth, view_depth, view_valid, rotation, translation, vali
         valid = valid & (depth > 0)
     height, width = depth.shape
     num = min(int(num_points), height * width)
-    # Solid angle of a pixel ∝ cos(latitude): weight by it so the sphere is sampled evenly.
-    _, lat = sphere.pixel_lonlat(height, width)
-    weights = jnp.cos(lat).reshape(-1)
     key_src, key_view, key_surface = jax.random.split(key, 3)
-    src = warp.transform_points(sphere.depth_to_points(depth).reshape(-1, 3), rotation, translation)  # Rᵀ (p − t)
+    src = sphere.depth_to_points(depth).reshape(-1, 3)
     src_ok = valid.reshape(-1)
-    x, x_valid = pointcloud.subsample(key_src, src, src_ok, num, weights=weights)
-    view = sphere.depth_to_points(view_depth).reshape(-1, 3)
-    view_ok = (view_valid & (view_depth > 0)).reshape(-1)
+    weights = _solid_angle_weights(height, width)
+    p, p_valid = pointcloud.subsample(key_src, src, src_ok, num, weights=weights)
     if reference_points is None:
         # Dense references: the nearest-neighbour distance between two sparse samples of the
         # same surface is a noise floor that shrinks with the depth scale, which biases the
         # losses toward smaller depths (measured in BENCHMARKS.md); the official code uses
         # every pixel as reference for the same reason of density.
-        return x, x_valid, view, view_ok, src, src_ok
+        return p, p_valid, src, src_ok, key_view
     num_ref = min(int(reference_points), height * width)
-    y, y_valid = pointcloud.subsample(key_view, view, view_ok, num_ref, weights=weights)
     s_pts, s_valid = pointcloud.subsample(key_surface, src, src_ok, num_ref, weights=weights)
-    return x, x_valid, y, y_valid, s_pts, s_valid
+    return p, p_valid, s_pts, s_valid, key_view
+
+
+def _solid_angle_weights(height: int, width: int) -> Array:
+    # Solid angle of a pixel ∝ cos(latitude): weight by it so the sphere is sampled evenly.
+    _, lat = sphere.pixel_lonlat(height, width)
+    return jnp.cos(lat).reshape(-1)
+
+
+def _grid_of(depth: Array, reference_points: Optional[int]):
+    # Dense references are whole panoramas (row-major H × W clouds): the kNN then prunes by
+    # pixel tiles instead of scoring every pixel (same neighbours; pointcloud.knn's ref_grid),
+    # ≈ 9× faster than brute force at 64 × 128 with M = 1024 (BENCHMARKS.md, knn block); below
+    # ~4 k pixels brute force is cheaper.
+    return depth.shape if reference_points is None and depth.size >= 4096 else None
+
+
+def _source_normals(p, p_valid, surface, surface_valid, *, num_neighbors, chunk, grid):
+    """PCA normals (M, 3) of D̂'s query points in D̂'s frame (zeros where undefined)."""
+    return pointcloud.estimate_normals(p, num_neighbors, valid=p_valid, reference=surface,
+                                       reference_valid=surface_valid, chunk=chunk, reference_grid=grid)
 
 
 def _mean_sq_range(depth: Array, valid: Array) -> Array:
@@ -318,24 +341,50 @@ def _mean_sq_range(depth: Array, valid: Array) -> Array:
     return jnp.sum(weight * jnp.square(depth)) / jnp.maximum(jnp.sum(weight), 1e-12)
 
 
-def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *, valid, num_points,
-                    num_neighbors, max_sq_dist, chunk, with_normal, reference_points=None,
-                    scale_invariant=False):
-    x, x_valid, y, y_valid, surface, surface_valid = _view_clouds(
-        key, depth, view_depth, view_valid, rotation, translation, valid, num_points, reference_points
-    )
+def _transform_normals(normals: Array, rotation: Array) -> Array:
+    """Normals (M, 3) of D̂'s planes in the view frame ``p ↦ Rᵀ (p − t)``: ``R⁻¹ n``, unit.
+
+    A plane n·p = c becomes (R⁻¹ n)·p' = c'. For a rigid pose R⁻¹ = Rᵀ and this is the PCA
+    normal of the moved cloud exactly (kNN and covariance eigenvectors commute with a rigid
+    motion); for a stretch (R = diag(k, k, 1), not rigid) it is the stretched plane's normal,
+    which the PCA normal of the stretched neighbourhood equals where the surface is locally
+    planar. Zero normals stay zero.
+    """
+    inverse = jnp.linalg.inv(rotation)
+    # By component (see pointcloud._dot3): row-wise n ↦ R⁻¹ n.
+    out = normals[:, 0:1] * inverse[:, 0] + normals[:, 1:2] * inverse[:, 1] + normals[:, 2:3] * inverse[:, 2]
+    norm_sq = pointcloud._dot3(out, out)
+    return out * jnp.where(norm_sq > 0, jax.lax.rsqrt(jnp.where(norm_sq > 0, norm_sq, 1.0)), 0.0)[:, None]
+
+
+def _view_terms(p, p_valid, source_normals, key_view, depth, view_depth, view_valid, rotation, translation, *,
+                num_neighbors, max_sq_dist, chunk, reference_points, scale_invariant, query_weights=None):
+    """Chamfer and normal terms of one view from D̂'s shared query points; normal None if no normals.
+
+    ``query_weights`` (M,): weight each query's terms (None: equal weights, what the losses
+    do with their solid-angle draw; the bench's full-resolution reference passes cos(latitude)
+    with every pixel as a query, the limit the M-point draw tends to).
+    """
+    _check_depth("view_depth", view_depth, depth.shape)
+    _check_mask("view_valid", view_valid, depth.shape)
+    _check_pose(rotation, translation)
+    height, width = depth.shape
+    x = warp.transform_points(p, rotation, translation)  # Rᵀ (p − t)
+    x_valid = p_valid
+    y = sphere.depth_to_points(view_depth).reshape(-1, 3)
+    y_valid = (view_valid & (view_depth > 0)).reshape(-1)
+    if reference_points is not None:
+        y, y_valid = pointcloud.subsample(key_view, y, y_valid, min(int(reference_points), height * width),
+                                          weights=_solid_angle_weights(height, width))
+    with_normal = source_normals is not None
     k = num_neighbors if with_normal else 1
     if k > y.shape[0]:
         raise ValueError(f"num_neighbors={k} exceeds the {y.shape[0]} reference points")
-    # Dense references are whole panoramas (row-major H × W clouds): the kNN then prunes by
-    # pixel tiles instead of scoring every pixel (same neighbours; pointcloud.knn's ref_grid),
-    # ≈ 9× faster than brute force at 64 × 128 with M = 1024 (BENCHMARKS.md, knn block); below
-    # ~4 k pixels brute force is cheaper.
-    grid = depth.shape if reference_points is None and depth.size >= 4096 else None
-    sq, idx = pointcloud.knn(x, y, k, ref_valid=y_valid, chunk=chunk, ref_grid=grid)
+    sq, idx = pointcloud.knn(x, y, k, ref_valid=y_valid, chunk=chunk, ref_grid=_grid_of(depth, reference_points))
     nearest = sq[:, 0]
     used = x_valid & (nearest < max_sq_dist)  # inf (no valid y) fails the test too
-    cham = _masked_mean(nearest, used)
+    weight = jnp.ones_like(nearest) if query_weights is None else query_weights
+    cham = _weighted_masked_mean(nearest, used, weight)
     if scale_invariant:
         # r² = mean squared range of both clouds, with gradient: scaling both predictions by s
         # scales the residual noise by s and r by s, so only the (1/s − 1)·t term, set by the
@@ -345,19 +394,31 @@ def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *
         cham = cham / scale_sq
     if not with_normal:
         return cham, None
-    normals = pointcloud.estimate_normals(x, num_neighbors, valid=x_valid, reference=surface,
-                                          reference_valid=surface_valid, chunk=chunk, reference_grid=grid)
-    has_normal = jnp.any(normals != 0, axis=-1)
+    normals = _transform_normals(source_normals, rotation)
+    has_normal = jnp.any(source_normals != 0, axis=-1)
     neighbours = y[jnp.maximum(idx, 0)]  # (M, k, 3); empty slots masked below
     offsets = jnp.where(jnp.isfinite(sq)[..., None], neighbours - x[:, None, :], 0.0)
     # By component: a reduce over the size-3 axis becomes a batched GEMM of 3-vectors on CPU
     # (pointcloud._dot3), several times slower forward and backward.
     plane_dist = jnp.abs(pointcloud._dot3(normals[:, None, :], offsets))
     pairs = (used & has_normal)[:, None] & jnp.isfinite(sq)
-    normal = _masked_mean(plane_dist, pairs)
+    normal = _weighted_masked_mean(plane_dist, pairs, jnp.broadcast_to(weight[:, None], pairs.shape))
     if scale_invariant:
         normal = normal / jnp.sqrt(scale_sq)
     return cham, normal
+
+
+def _chamfer_normal(key, depth, view_depth, view_valid, rotation, translation, *, valid, num_points,
+                    num_neighbors, max_sq_dist, chunk, with_normal, reference_points=None,
+                    scale_invariant=False):
+    p, p_valid, surface, surface_valid, key_view = _source_clouds(key, depth, valid, num_points, reference_points)
+    normals = None
+    if with_normal:
+        normals = _source_normals(p, p_valid, surface, surface_valid, num_neighbors=num_neighbors, chunk=chunk,
+                                  grid=_grid_of(depth, reference_points))
+    return _view_terms(p, p_valid, normals, key_view, depth, view_depth, view_valid, rotation, translation,
+                       num_neighbors=num_neighbors, max_sq_dist=max_sq_dist, chunk=chunk,
+                       reference_points=reference_points, scale_invariant=scale_invariant)
 
 
 @_geometry_doc
@@ -469,6 +530,92 @@ def chamfer_normal_loss(
                            num_points=num_points, num_neighbors=num_neighbors, max_sq_dist=max_sq_dist,
                            chunk=chunk, with_normal=True, reference_points=reference_points,
                            scale_invariant=scale_invariant)
+
+
+@_geometry_doc
+def chamfer_normal_loss_views(
+    key: Array,
+    depth: Array,
+    view_depth: Array,
+    view_valid: Array,
+    rotation: Array,
+    translation: Array,
+    *,
+    valid: Optional[Array] = None,
+    num_points: int = 4096,
+    num_neighbors: int = 15,
+    max_sq_dist: float = 0.5,
+    reference_points: Optional[int] = None,
+    chunk: int = 1024,
+    scale_invariant: bool = False,
+) -> Tuple[Array, Array]:
+    """``chamfer_normal_loss`` against N views of one image, with one draw of D̂'s points.
+
+    The M query points of D̂ and their PCA normals are computed once, in D̂'s frame, and
+    moved into each view (normals by ``R⁻¹ n``); each view then needs only its own kNN
+    search. Per view this is the single-view loss with the same subsampling rule — the
+    views just share the draw, as views of one image share D̂ — and it saves N − 1 of the
+    N normal searches of a vmap of ``chamfer_normal_loss`` (``BENCHMARKS.md``). For a
+    stretch view the normals are the stretched planes' (see ``_transform_normals``).
+
+    Args:
+      <geometry arguments>
+      num_neighbors: k of the normals and of the point-to-plane neighbours.
+
+    Shapes: ``view_depth``/``view_valid`` (N, H, W), ``rotation`` (N, 3, 3), ``translation``
+    (N, 3); ``depth`` (H, W) as in the single-view loss.
+
+    Returns:
+      ``(chamfer (N,), normal (N,))``: per view, the () values of ``chamfer_normal_loss``.
+    """
+    if view_depth.ndim != 3:
+        raise ValueError(f"view_depth must be (N, H, W) for N views, got shape {view_depth.shape}")
+    n = view_depth.shape[0]
+    if view_valid.shape[:1] != (n,) or rotation.shape != (n, 3, 3) or translation.shape != (n, 3):
+        raise ValueError(
+            f"views disagree: view_depth {view_depth.shape}, view_valid {view_valid.shape}, "
+            f"rotation {rotation.shape} (need ({n}, 3, 3)), translation {translation.shape} (need ({n}, 3))"
+        )
+    p, p_valid, surface, surface_valid, key_view = _source_clouds(key, depth, valid, num_points, reference_points)
+    normals = _source_normals(p, p_valid, surface, surface_valid, num_neighbors=num_neighbors, chunk=chunk,
+                              grid=_grid_of(depth, reference_points))
+
+    def one(key_v, vd, vv, r, t):
+        return _view_terms(p, p_valid, normals, key_v, depth, vd, vv, r, t, num_neighbors=num_neighbors,
+                           max_sq_dist=max_sq_dist, chunk=chunk, reference_points=reference_points,
+                           scale_invariant=scale_invariant)
+
+    return jax.vmap(one)(jax.random.split(key_view, n), view_depth, view_valid, rotation, translation)
+
+
+def view_scale_ratio(view_depth: Array, splat_depth: Array, valid: Array) -> Array:
+    """Median of ``view_depth / splat_depth`` over ``valid`` pixels, under stop-gradient.
+
+    A synthetic view's image is a resampling of the original (splat, holes filled), and the
+    network's prediction on it is not at the scale of the geometry it was rendered from: on
+    the embedded benchmark the source network predicts its views 1.4 % farther than the
+    warped D̂ in domain and 4–8 % farther on target domains (``BENCHMARKS.md``, "view scale
+    bias"). Consistency losses then move the scale of every depth by that bias instead of
+    learning shape. Dividing the view's prediction by this ratio before the Chamfer/normal
+    losses removes the relative-scale pull (``AdaptConfig.align_view_scale``, a departure
+    from the paper). 1 where no pixel is valid.
+
+    Args:
+      view_depth: (H, W) the network's prediction on the view.
+      splat_depth: (H, W) the range the splat carried into the view (D̂ warped; 0 = none).
+      valid: (H, W) bool, pixels where both are known.
+
+    Returns:
+      () positive scalar, no gradient.
+    """
+    _check_depth("view_depth", view_depth)
+    _check_depth("splat_depth", splat_depth, view_depth.shape)
+    _check_mask("valid", valid, view_depth.shape)
+    view_depth, splat_depth = jax.lax.stop_gradient(view_depth), jax.lax.stop_gradient(splat_depth)
+    use = valid & (splat_depth > 0) & (view_depth > 0)
+    ratio = jnp.where(use, view_depth / jnp.where(use, splat_depth, 1.0), jnp.nan)
+    median = jnp.nanmedian(ratio)
+    return jnp.where(jnp.any(use), median, 1.0)
 
 
 # ---------------------------------------------------------------- consistency baselines

@@ -112,17 +112,20 @@ def ours_objective(x: LossInputs) -> Tuple[Array, Dict[str, Array]]:
         jax.random.split(key_views, b), images, jax.lax.stop_gradient(depth), cfg
     )
     view_depth = x.predict(views.images.reshape(b * n, h, w, 3)).reshape(b, n, h, w)
+    if cfg.align_view_scale:
+        ratio = jax.vmap(jax.vmap(losses.view_scale_ratio))(view_depth, views.splat_depth, views.valid)
+        view_depth = view_depth / ratio[..., None, None]
 
-    def per_view(key, d, vd, valid, rotation, translation):
-        return losses.chamfer_normal_loss(
+    def per_image(key, d, vd, valid, rotation, translation):
+        # One draw of D̂'s points and normals serves all of the image's views.
+        return losses.chamfer_normal_loss_views(
             key, d, vd, valid, rotation, translation,
             num_points=cfg.num_points, num_neighbors=cfg.num_neighbors, max_sq_dist=cfg.max_sq_dist,
             chunk=cfg.knn_chunk, scale_invariant=cfg.scale_invariant_geometry,
         )
 
-    point_keys = jax.random.split(key_points, b * n).reshape(b, n, -1)
-    chamfer, normal = jax.vmap(jax.vmap(per_view, in_axes=(0, None, 0, 0, 0, 0)))(
-        point_keys, depth, view_depth, views.valid, views.rotation, views.translation
+    chamfer, normal = jax.vmap(per_image)(
+        jax.random.split(key_points, b), depth, view_depth, views.valid, views.rotation, views.translation
     )
     reference = _single(x.predict_ref)
     stretch = jax.vmap(

@@ -53,6 +53,7 @@ __all__ = [
     "make_model",
     "init_variables",
     "count_params",
+    "max_pool_3x3",
     "antialiased_max_pool",
     "upsample_bilinear_2x",
 ]
@@ -144,6 +145,43 @@ MODEL_PRESETS = {
 }
 
 
+@jax.custom_vjp
+def max_pool_3x3(x: Array) -> Array:
+    """3×3 max, stride 1, padding 1 (padded cells never win): (B, H, W, C) -> (B, H, W, C).
+
+    The same values and the same gradient as ``flax.linen.max_pool(x, (3, 3), (1, 1),
+    ((1, 1), (1, 1)))`` — the gradient goes to the *first* maximum of each window in
+    row-major order, as XLA's select-and-scatter and PyTorch's max-pool do — written as
+    maxima of shifted slices: XLA's CPU reduce-window/select-and-scatter pair ran 4–9× slower
+    than these elementwise passes (``BENCHMARKS.md``, "max-pool").
+    """
+    return _max_pool_3x3_fwd(x)[0]
+
+
+def _max_pool_3x3_fwd(x: Array):
+    height, width = x.shape[1:3]
+    padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
+    rows = jnp.maximum(jnp.maximum(padded[:, :, 0:width], padded[:, :, 1:width + 1]), padded[:, :, 2:width + 2])
+    pooled = jnp.maximum(jnp.maximum(rows[:, 0:height], rows[:, 1:height + 1]), rows[:, 2:height + 2])
+    return pooled, (padded, pooled)
+
+
+def _max_pool_3x3_bwd(residuals, grad):
+    padded, pooled = residuals
+    height, width = pooled.shape[1:3]
+    taken = jnp.zeros(pooled.shape, bool)
+    grad_padded = jnp.zeros(padded.shape, grad.dtype)
+    for dy in range(3):  # row-major window order: the first maximum takes the gradient
+        for dx in range(3):
+            hit = (padded[:, dy:dy + height, dx:dx + width] == pooled) & ~taken
+            taken = taken | hit
+            grad_padded = grad_padded.at[:, dy:dy + height, dx:dx + width].add(jnp.where(hit, grad, 0.0))
+    return (grad_padded[:, 1:height + 1, 1:width + 1],)
+
+
+max_pool_3x3.defvjp(_max_pool_3x3_fwd, _max_pool_3x3_bwd)
+
+
 def antialiased_max_pool(x: Array) -> Array:
     """Pano3D's ``AntialiasedMaxPool2d`` (kernel 3): (B, H, W, C) -> (B, ⌈H/2⌉, ⌈W/2⌉, C).
 
@@ -152,7 +190,7 @@ def antialiased_max_pool(x: Array) -> Array:
     applied as two strided 1-D passes of slices: cheaper on CPU than a grouped conv and exact
     up to float rounding.
     """
-    pooled = nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
+    pooled = max_pool_3x3(x)
     padded = jnp.pad(pooled, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
     out_h = (padded.shape[1] - 3) // 2 + 1
     out_w = (padded.shape[2] - 3) // 2 + 1

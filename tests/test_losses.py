@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import analytic
-from pcal_jax import losses, sphere, stretch
+from pcal_jax import losses, sphere, stretch, warp
 
 H, W = 32, 64
 LO, HI = np.array([-2.5, -2.0, -1.4]), np.array([3.0, 2.5, 1.3])
@@ -180,6 +180,83 @@ def test_scale_invariant_geometry_does_not_reward_shrinking_noisy_predictions(mo
     assert abs(float(d_normed)) < 1e-3 * float(d_plain), (float(d_normed), float(d_plain))
     np.testing.assert_allclose(float(jax.jit(lambda: total(0.7, True))()), float(jax.jit(lambda: total(1.0, True))()),
                                rtol=1e-4)
+
+
+def test_views_loss_is_the_single_view_loss_of_each_view(moved_room):
+    # One draw of D̂'s points shared by the views: with dense references the single-view
+    # loss under the same key draws the same points, so each view's value must agree.
+    depth, view_depth, R, t = moved_room
+    k = 1.2
+    _, stretched = room(scale=k)
+    view_depths = jnp.stack([view_depth, stretched, depth])
+    valids = jnp.ones((3, H, W), bool)
+    rotations = jnp.stack([R, stretch.stretch_transform(k), jnp.eye(3)])
+    translations = jnp.stack([t, jnp.zeros(3), jnp.zeros(3)])
+    key = jax.random.PRNGKey(4)
+    opts = dict(num_points=256, num_neighbors=8, scale_invariant=True)
+    many = jax.jit(lambda *a: losses.chamfer_normal_loss_views(key, *a, **opts))(
+        depth, view_depths, valids, rotations, translations)
+    single = jax.jit(jax.vmap(lambda vd, vv, r, tt: losses.chamfer_normal_loss(key, depth, vd, vv, r, tt, **opts)))(
+        view_depths, valids, rotations, translations)
+    np.testing.assert_allclose(np.asarray(many), np.asarray(single), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="views disagree"):
+        losses.chamfer_normal_loss_views(key, depth, view_depths, valids, rotations[:2], translations, **opts)
+
+
+def test_normals_moved_into_the_view_are_the_normals_of_the_moved_cloud(moved_room):
+    # Independent truth: PCA normals estimated afresh on the moved (rigid) or stretched cloud.
+    from pcal_jax import pointcloud
+
+    depth, _, R, t = moved_room
+    points = sphere.depth_to_points(depth).reshape(-1, 3)
+    normals = pointcloud.estimate_normals(points, 15)
+    for rotation, translation, floor in ((R, t, 0.9999), (stretch.stretch_transform(1.3), jnp.zeros(3), 0.99)):
+        moved = warp.transform_points(points, rotation, translation)
+        fresh = np.asarray(pointcloud.estimate_normals(moved, 15))
+        carried = np.asarray(losses._transform_normals(normals, rotation))
+        cos = np.abs(np.sum(fresh * carried, axis=-1))  # the sign is the camera's side: ignored
+        np.testing.assert_allclose(np.linalg.norm(carried, axis=-1), 1.0, rtol=1e-5)
+        # Rigid: every normal. Stretch: planar neighbourhoods (most of a box room's pixels).
+        assert np.median(cos) > floor and np.mean(cos > 0.99) > 0.8, (np.median(cos), np.mean(cos > 0.99))
+    wrong = np.asarray(pointcloud.estimate_normals(warp.transform_points(points, R, t), 15))
+    walls = np.abs(np.asarray(normals)[:, 2]) < 0.5  # the yaw turns wall normals only
+    assert np.median(np.abs(np.sum(wrong * np.asarray(normals), axis=-1))[walls]) < 0.9  # unrotated ones differ
+
+
+def test_view_scale_ratio_is_the_median_ratio_on_valid_pixels(moved_room):
+    depth, view_depth, R, t = moved_room
+    _, splat_depth, valid = jax.jit(warp.synthesize_view)(smooth_image(), depth, R, t)
+    assert 0.5 < float(valid.mean()) < 1.0  # a real view: some disocclusion holes
+    rng = np.random.default_rng(3)
+    biased = 1.07 * splat_depth * jnp.asarray(1 + 0.01 * rng.standard_normal((H, W)), jnp.float32)
+    biased = jnp.where(valid, biased, 100.0)  # what the network says in the holes is not counted
+    ratio = jax.jit(losses.view_scale_ratio)(biased, splat_depth, valid)
+    use = np.asarray(valid)
+    expected = np.median(np.asarray(biased)[use] / np.asarray(splat_depth)[use])
+    np.testing.assert_allclose(float(ratio), expected, rtol=1e-6)
+    assert abs(float(ratio) - 1.07) < 0.005
+    # No valid pixel (a stretch view's splat depth is 0): no rescaling.
+    assert float(losses.view_scale_ratio(biased, jnp.zeros((H, W)), valid)) == 1.0
+    # Under stop-gradient: the ratio never trains the network.
+    grad = jax.grad(lambda s: losses.view_scale_ratio(s * biased, splat_depth, valid))(1.0)
+    assert float(grad) == 0.0
+
+
+def test_aligning_the_view_scale_removes_a_view_bias_from_the_geometry_losses(moved_room):
+    # The true D̂ and a view predicted 8 % too far (the bias of the network on resampled
+    # views): the raw Chamfer sees a scale error, the aligned one the true geometry.
+    depth, view_depth, R, t = moved_room
+    _, splat_depth, valid = jax.jit(warp.synthesize_view)(smooth_image(), depth, R, t)
+    biased_view = 1.08 * view_depth
+    ratio = losses.view_scale_ratio(biased_view, splat_depth, valid)
+    ones = jnp.ones((H, W), bool)
+    key = jax.random.PRNGKey(2)
+    fn = jax.jit(losses.chamfer_normal_loss, static_argnames=("num_points",))
+    true = fn(key, depth, view_depth, ones, R, t, num_points=512)
+    raw = fn(key, depth, biased_view, ones, R, t, num_points=512)
+    aligned = fn(key, depth, biased_view / ratio, ones, R, t, num_points=512)
+    assert float(raw[0]) > 2 * float(true[0]) and float(raw[1]) > 2 * float(true[1]), (raw, true)
+    np.testing.assert_allclose(np.asarray(aligned), np.asarray(true), rtol=0.3, atol=2e-4)
 
 
 def test_a_stretch_is_a_valid_view_transform(geometry):

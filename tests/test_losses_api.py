@@ -12,7 +12,8 @@ import pytest
 from pcal_jax import losses, sphere, warp
 
 PUBLIC = sorted(losses.__all__)
-RANDOM = {"chamfer_loss", "normal_loss", "chamfer_normal_loss", "mask_loss", "drop_patches"}
+RANDOM = {"chamfer_loss", "normal_loss", "chamfer_normal_loss", "chamfer_normal_loss_views", "mask_loss",
+          "drop_patches"}
 RNG_NAMES = re.compile(r"^(rng|prng|seed|random|prng_key|rng_key|.*_key|key_.*)$")
 
 
@@ -89,6 +90,11 @@ CASES = {
     "chamfer_loss": lambda p, s, k: losses.chamfer_loss(k, *geometry_inputs(p, s), num_points=128),
     "normal_loss": lambda p, s, k: losses.normal_loss(k, *geometry_inputs(p, s), **GEOMETRY),
     "chamfer_normal_loss": lambda p, s, k: sum(losses.chamfer_normal_loss(k, *geometry_inputs(p, s), **GEOMETRY)),
+    # Two views of the sample: the view itself and the same view mirrored in yaw.
+    "chamfer_normal_loss_views": lambda p, s, k: sum(jnp.sum(v) for v in losses.chamfer_normal_loss_views(
+        k, net(p, s["image"])[0], jnp.stack([net(p, s["view_image"])[0], net(p, s["view_image"][:, ::-1])[0]]),
+        jnp.stack([s["view_valid"], s["view_valid"][:, ::-1]]), jnp.stack([s["rotation"], s["rotation"].T]),
+        jnp.stack([s["translation"], -s["translation"]]), **GEOMETRY)),
     "flip_loss": lambda p, s, k: losses.flip_loss(net(p, s["image"])[0], s["image"], lambda im: net(p, im)),
     "mask_loss": lambda p, s, k: losses.mask_loss(k, net(p, s["image"])[0], s["image"], lambda im: net(p, im)[0]),
     "photometric_loss": lambda p, s, k: losses.photometric_loss(
@@ -102,7 +108,8 @@ CASES = {
     "feature_consistency_loss": lambda p, s, k: losses.feature_consistency_loss(
         net(p, s["image"])[1], s["image"], s["source_image"], s["gt"], lambda im: net(p, im)),
 }
-NOT_A_LOSS = {"stretch_targets", "drop_patches"}  # exercised through stretch_loss / mask_loss
+# Exercised through stretch_loss / mask_loss; view_scale_ratio has no gradient by design.
+NOT_A_LOSS = {"stretch_targets", "drop_patches", "view_scale_ratio"}
 
 
 def make_batch(seed):

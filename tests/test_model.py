@@ -127,6 +127,40 @@ def test_antialiased_max_pool_matches_brute_force(shape):
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
 
 
+def _np_max_pool_3x3_grad(x, g):
+    """Gradient of sum(g * maxpool3x3(x)) by brute force: each window's first maximum
+    (row-major, PyTorch's and XLA's select rule) receives that output's g."""
+    h, w = x.shape
+    padded = np.full((h + 2, w + 2), -np.inf)
+    padded[1:-1, 1:-1] = x
+    grad = np.zeros((h + 2, w + 2))
+    for i in range(h):
+        for j in range(w):
+            window = padded[i:i + 3, j:j + 3]
+            di, dj = np.unravel_index(np.argmax(window), (3, 3))  # argmax: first maximum, row-major
+            grad[i + di, j + dj] += g[i, j]
+    return grad[1:-1, 1:-1]
+
+
+@pytest.mark.parametrize("shape", [(8, 16), (5, 7)])
+def test_max_pool_3x3_value_and_gradient_match_brute_force_with_ties(shape):
+    # ReLU-then-rounded values: many equal maxima in a window, where the choice of the
+    # winner decides the gradient.
+    rng = np.random.default_rng(1)
+    x = np.maximum(rng.normal(size=(2, *shape, 3)), 0).round(1).astype(np.float32)
+    g = rng.normal(size=x.shape).astype(np.float32)
+    value, vjp = jax.vjp(jax.jit(M.max_pool_3x3), jnp.asarray(x))
+    (grad,) = jax.jit(vjp)(jnp.asarray(g))
+    for b in range(2):
+        for c in range(3):
+            padded = np.pad(x[b, :, :, c], 1, constant_values=-np.inf)
+            expected = [[padded[i:i + 3, j:j + 3].max() for j in range(shape[1])] for i in range(shape[0])]
+            np.testing.assert_array_equal(np.asarray(value)[b, :, :, c], expected)
+            np.testing.assert_allclose(np.asarray(grad)[b, :, :, c], _np_max_pool_3x3_grad(x[b, :, :, c], g[b, :, :, c]),
+                                       rtol=1e-6, atol=1e-6)
+    assert float(np.mean(x == 0)) > 0.3  # the ties really occur
+
+
 def _np_upsample_bilinear_2x(x):
     """PyTorch bilinear interpolate, align_corners=False, scale 2, on (H, W)."""
     h, w = x.shape
