@@ -156,8 +156,15 @@ def _bench_presets() -> Dict[str, BenchPreset]:
 # BatchNorm forward). Read off methods.py: a forward whose output only feeds a
 # stop-gradient (targets, view synthesis) needs no backward; ours and tent differentiate
 # both the image and the view predictions; the reference runs on 2 stretches per image.
-def required_work(method: str, b: int, n: int, *, pseudo_label_rotations: int = 4) -> List[Tuple[str, int]]:
-    """[(kind, batch), ...] of the network evaluations ``method``'s step needs at batch b, N_aug n."""
+def required_work(method: str, b: int, n: int, *, pseudo_label_rotations: int = 4,
+                  stretch_taken: bool = True) -> List[Tuple[str, int]]:
+    """[(kind, batch), ...] of the network evaluations ``method``'s step needs at batch b, N_aug n.
+
+    ``stretch_taken=False``: a batch with no small or large scene, where ours/tent skip the
+    stretch loss's reference forwards (``methods.ours_objective``'s cond).
+    """
+    if method in ("ours", "tent") and not stretch_taken:
+        return [("fwdbwd", b), ("fwdbwd", b * n)]
     table = {
         "no_adaptation": [],
         "bn_stats": [("fwd_train", b)],
@@ -569,9 +576,12 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     # The step's own peak (before any network-alone function is compiled or run here).
     out["step_peak_rss_mb"] = peak_rss_mb()
 
-    work = required_work(method.name, b, n, pseudo_label_rotations=config.pseudo_label_rotations) \
-        if task.get("network", True) else []
-    unique = sorted(set(work))
+    work_by_branch = {
+        br: required_work(method.name, b, n, pseudo_label_rotations=config.pseudo_label_rotations,
+                          stretch_taken=logs[br].get("stretch_views", 0.0) > 0) if task.get("network", True) else []
+        for br in branches
+    }
+    unique = sorted({item for work in work_by_branch.values() for item in work})
     nets = network_functions(model, {"params": first_state.params, "batch_stats": first_state.batch_stats})
     net_compiled, net_args = {}, {}
     rng = np.random.default_rng(0)
@@ -592,8 +602,9 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     out["step_s"] = {br: step_times[br] for br in branches}
     out["step_median_s"] = {br: _median(step_times[br]) for br in branches}
     out["network_s"] = {f"{kind}@{nb}": _median(ts) for (kind, nb), ts in net_times.items()}
-    out["required_work"] = [f"{kind}@{nb}" for kind, nb in work]
-    out["required_s"] = float(sum(_median(net_times[k]) for k in work)) if work else 0.0
+    out["required_work"] = {br: [f"{kind}@{nb}" for kind, nb in work] for br, work in work_by_branch.items()}
+    out["required_s"] = {br: float(sum(_median(net_times[k]) for k in work)) if work else 0.0
+                         for br, work in work_by_branch.items()}
     out["samples"] = augmented_samples(method.name, b, n)
     if task.get("profile"):
         br = branches[0]
@@ -930,34 +941,15 @@ def compare_outputs(a, b) -> Dict[str, float]:
     return {"max_abs_diff": abs_diff, "max_rel_diff": rel_diff}
 
 
-def _max_pool_shifted(x):
-    """Pano3D's antialiased max-pool with the 3×3 stride-1 max as shifted maxima (the xla variant).
+def _max_pool_reduce_window(x):
+    """The 3×3 stride-1 max as XLA's reduce-window (the ``maxpool_reduce_window`` variant).
 
-    Same values as ``model.antialiased_max_pool``: the max over the 3×3 window with
-    −inf padding, as two separable passes of ``jnp.maximum`` over shifted slices (fused
-    elementwise code, forward and backward) instead of XLA's reduce-window, whose gradient
-    on CPU is a variadic reduce-window plus a scatter.
+    What ``model.max_pool_3x3`` replaced: same values and gradient (first maximum per
+    window), but its gradient on CPU is a select-and-scatter.
     """
-    import jax.numpy as jnp
+    import flax.linen as nn
 
-    neg = jnp.full_like(x[:, :1], -jnp.inf)
-    rows = jnp.concatenate([neg, x, neg], axis=1)
-    x = jnp.maximum(jnp.maximum(rows[:, :-2], rows[:, 1:-1]), rows[:, 2:])
-    neg = jnp.full_like(x[:, :, :1], -jnp.inf)
-    cols = jnp.concatenate([neg, x, neg], axis=2)
-    pooled = jnp.maximum(jnp.maximum(cols[:, :, :-2], cols[:, :, 1:-1]), cols[:, :, 2:])
-    return _blur(pooled)
-
-
-def _blur(pooled):
-    # The reflect-pad + [1,2,1]⊗[1,2,1]/16 stride-2 blur of model.antialiased_max_pool.
-    import jax.numpy as jnp
-
-    padded = jnp.pad(pooled, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-    out_h = (padded.shape[1] - 3) // 2 + 1
-    out_w = (padded.shape[2] - 3) // 2 + 1
-    rows = (padded[:, 0:2 * out_h - 1:2] + 2.0 * padded[:, 1:2 * out_h:2] + padded[:, 2:2 * out_h + 1:2]) * 0.25
-    return (rows[:, :, 0:2 * out_w - 1:2] + 2.0 * rows[:, :, 1:2 * out_w:2] + rows[:, :, 2:2 * out_w + 1:2]) * 0.25
+    return nn.max_pool(x, (3, 3), strides=(1, 1), padding=((1, 1), (1, 1)))
 
 
 def task_network(task: Mapping[str, Any]) -> Dict[str, Any]:
@@ -969,8 +961,8 @@ def task_network(task: Mapping[str, Any]) -> Dict[str, Any]:
 
     preset = _bench_presets()[task["preset"]]
     variant = task.get("variant", "baseline")
-    if variant == "maxpool_shifted":
-        model_lib.antialiased_max_pool = _max_pool_shifted  # UNet looks the function up at call time
+    if variant == "maxpool_reduce_window":
+        model_lib.max_pool_3x3 = _max_pool_reduce_window  # looked up when the UNet is traced
     model = model_lib.make_model(preset.model)
     height, width = model.config.resolution
     variables = network_variables(model, depth_bias=BRANCH_BIAS["none"])
@@ -1258,14 +1250,14 @@ def render_step(results: Sequence[Mapping[str, Any]], preset: BenchPreset) -> st
     rows = []
     for r in ok:
         for br, median in r["step_median_s"].items():
-            req = r.get("required_s") or 0.0
+            req = r.get("required_s", {}).get(br) or 0.0
             stretch = r["logs"].get(br, {}).get("stretch_views")
             name = r["method"] + (f" (stretch {'taken' if stretch and stretch > 0 else 'not taken'})"
                                   if r["method"] in ("ours", "tent") else "")
             rows.append([
                 name, _fmt_s(median), _fmt_s(median / max(r["samples"], 1)), f"{r['compile_s']:.1f} s",
                 _fmt_mb(r.get("step_peak_rss_mb", r["peak_rss_mb"])), _fmt_mb(r["xla_memory"].get("temp_mb")),
-                _work_text(r.get("required_work", [])), _fmt_s(req) if req else "—",
+                _work_text(r.get("required_work", {}).get(br, [])), _fmt_s(req) if req else "—",
                 f"{median / req:.2f}" if req else "—",
             ])
     header = ["method", "adapt_step / call", "/ augmented sample", "compile", "peak RSS", "XLA temp",
@@ -1534,7 +1526,7 @@ XLA_VARIANTS = (
                  "--xla_cpu_fast_math_honor_functions=true"),
     ("baseline", "--xla_cpu_prefer_vector_width=512"),
     ("bf16", ""),
-    ("maxpool_shifted", ""),
+    ("maxpool_reduce_window", ""),
 )
 
 

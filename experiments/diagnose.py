@@ -29,7 +29,7 @@ from typing import Dict, List, Optional, Sequence
 
 import numpy as np
 
-__all__ = ["main", "trace_variant", "scale_gap"]
+__all__ = ["main", "trace_variant", "scale_gap", "view_bias"]
 
 
 def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, depths: np.ndarray, *,
@@ -101,6 +101,38 @@ def scale_gap(runner, split) -> Dict[str, float]:
     return {"MAE": mae, "MAE_scaled": mae_scaled, "median_ratio": float(np.median(ratios))}
 
 
+def view_bias(runner, split, adapt_config, *, num_images: int = 24, seed: int = 1) -> Dict[str, float]:
+    """How far the source network predicts its synthetic views from the geometry they show.
+
+    For the first ``num_images`` panoramas of ``split``: the source prediction D̂, the
+    preset's ``config.num_views`` synthetic views of each (``adapt.make_views``, holes filled
+    as configured), and the network's prediction on every view; per view the median ratio of
+    that prediction to the splatted D̂ (``losses.view_scale_ratio``). Returns
+    ``{"median_ratio", "q25", "q75"}`` over the pose views (> 1: views are predicted farther
+    than the geometry they were rendered from, so consistency pulls D̂ outward).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from pcal_jax import adapt, losses
+    from pcal_jax.methods import get_method
+
+    source = adapt.init_state(get_method("no_adaptation"), runner.variables, adapt.AdaptConfig())
+    images = jnp.asarray(split.images[:num_images])
+    depth = runner.predict(source, images)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(images))
+    views = jax.jit(jax.vmap(adapt.make_views, in_axes=(0, 0, 0, None)), static_argnums=3)(keys, images, depth,
+                                                                                          adapt_config)
+    flat = views.images.reshape((-1,) + images.shape[1:])
+    view_depth = np.concatenate([np.asarray(runner.predict(source, flat[i:i + 16])) for i in range(0, len(flat), 16)])
+    ratio = np.asarray(jax.jit(jax.vmap(losses.view_scale_ratio))(
+        jnp.asarray(view_depth), views.splat_depth.reshape(view_depth.shape), views.valid.reshape(view_depth.shape)))
+    pose = ~np.asarray(views.is_stretch).reshape(-1)
+    ratio = ratio[pose] if pose.any() else np.ones(1)
+    return {"median_ratio": float(np.median(ratio)), "q25": float(np.quantile(ratio, 0.25)),
+            "q75": float(np.quantile(ratio, 0.75))}
+
+
 def _scene_batch(split, scene: int, num_images: int):
     scene_ids = np.unique(split.scene_ids)
     if not 0 <= scene < len(scene_ids):
@@ -130,6 +162,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
                              '"" = the preset as it is, the default)')
     parser.add_argument("--scale-gap", action="store_true",
                         help="print the source network's MAE with and without a per-image scale oracle, per shift")
+    parser.add_argument("--view-bias", action="store_true",
+                        help="print, per split, the median ratio of the source network's prediction on its "
+                             "synthetic views to the geometry they were rendered from")
     parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
 
@@ -163,6 +198,16 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, List[float
             g = gaps[name]
             print(f"{name:16s} {g['MAE']:6.3f}   {g['MAE_scaled']:6.3f}              {g['median_ratio']:6.3f}")
         return gaps
+    if args.view_bias:
+        names = [args.split] if args.split else ["source_val", "target", "large", "small"]
+        print("split          view / geometry scale: median   (quartiles)")
+        biases = {}
+        for name in names:
+            if name not in runner.splits:
+                raise SystemExit(f"error: unknown split {name!r}; valid: {', '.join(sorted(runner.splits))}")
+            b = biases[name] = view_bias(runner, runner.splits[name], adapt_configs[0], seed=args.seed + 1)
+            print(f"{name:14s} {b['median_ratio']:6.3f}   ({b['q25']:.3f} – {b['q75']:.3f})")
+        return biases
     if args.split is not None:
         if args.split not in runner.splits:
             raise SystemExit(f"error: unknown split {args.split!r}; valid: {', '.join(sorted(runner.splits))}")

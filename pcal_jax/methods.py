@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from pcal_jax import losses
-from pcal_jax.adapt import AdaptConfig, make_views
+from pcal_jax.adapt import AdaptConfig, make_views, scene_size_flags
 
 Array = jax.Array
 
@@ -128,13 +128,21 @@ def ours_objective(x: LossInputs) -> Tuple[Array, Dict[str, Array]]:
         jax.random.split(key_points, b), depth, view_depth, views.valid, views.rotation, views.translation
     )
     reference = _single(x.predict_ref)
-    stretch = jax.vmap(
-        lambda d, image: losses.stretch_loss(
-            d, image, reference,
-            delta_low=cfg.delta_low, delta_high=cfg.delta_high, sigma=cfg.sigma,
-            log_thresholds=cfg.log_thresholds, log_low=cfg.log_low, log_high=cfg.log_high,
-        )
-    )(depth, images)
+
+    def stretch_terms():
+        return jax.vmap(
+            lambda d, image: losses.stretch_loss(
+                d, image, reference,
+                delta_low=cfg.delta_low, delta_high=cfg.delta_high, sigma=cfg.sigma,
+                log_thresholds=cfg.log_thresholds, log_low=cfg.log_low, log_high=cfg.log_high,
+            )
+        )(depth, images)
+
+    # The stretch loss is 0 unless an image's scene is small or large; the 2 reference
+    # forwards per image it needs are skipped for the whole batch when none is (an unbatched
+    # cond: the batch decides together, so no operand is broadcast per image).
+    small, large = jax.vmap(lambda d: scene_size_flags(d, cfg))(depth)
+    stretch = jax.lax.cond(jnp.any((small | large) & (weights > 0)), stretch_terms, lambda: jnp.zeros((b,), depth.dtype))
     per_image = (
         cfg.stretch_weight * stretch
         + cfg.chamfer_weight * chamfer.mean(axis=1)

@@ -30,7 +30,7 @@ import pytest
 
 from experiments import bench
 from pcal_jax import pointcloud
-from pcal_jax.model import antialiased_max_pool, init_variables, make_model
+from pcal_jax.model import init_variables, make_model
 
 # ------------------------------------------------------------------- BENCHMARKS.md blocks
 
@@ -55,8 +55,8 @@ def test_update_keeps_everything_but_its_own_blocks():
 
 def test_render_step_computes_per_sample_and_overhead():
     result = {"method": "ours", "step_median_s": {"none": 2.0}, "samples": 8, "compile_s": 30.0,
-              "peak_rss_mb": 1500.0, "xla_memory": {"temp_mb": 100.0}, "required_work": ["fwdbwd@2", "fwdbwd@6"],
-              "required_s": 1.6, "logs": {"none": {"stretch_views": 0.0}}, "network_s": {"fwdbwd@2": 0.4},
+              "peak_rss_mb": 1500.0, "xla_memory": {"temp_mb": 100.0}, "required_work": {"none": ["fwdbwd@2", "fwdbwd@6"]},
+              "required_s": {"none": 1.6}, "logs": {"none": {"stretch_views": 0.0}}, "network_s": {"fwdbwd@2": 0.4},
               "load_before": 1.0, "load_after": 2.0}
     text = bench.render_step([result], bench._bench_presets()["smoke"])
     row = next(line for line in text.splitlines() if line.startswith("| ours"))
@@ -111,17 +111,20 @@ def _sub_jaxprs(value):
             yield from _sub_jaxprs(item)
 
 
-def _first_layer_convs(jaxpr, out):
+def _first_layer_convs(jaxpr, out, *, into_conds=True):
     """Batch sizes of the first (3-channel) conv's forwards and of its kernel gradients, recursively.
 
     Every network evaluation runs the first conv once on its image batch (N, H, W, 3); a
     differentiated one also runs that conv's kernel gradient, a conv whose output has the
-    kernel's (3, 3, 3, C) shape and whose lhs is the same image batch.
+    kernel's (3, 3, 3, C) shape and whose lhs is the same image batch. ``into_conds=False``
+    leaves out what runs only in a ``lax.cond`` branch (what a step may skip).
     """
     for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "cond" and not into_conds:
+            continue
         for value in eqn.params.values():
             for sub in _sub_jaxprs(value):
-                _first_layer_convs(sub, out)
+                _first_layer_convs(sub, out, into_conds=into_conds)
         if eqn.primitive.name != "conv_general_dilated":
             continue
         lhs, rhs = (tuple(v.aval.shape) for v in eqn.invars)
@@ -162,6 +165,10 @@ def test_required_work_is_what_the_step_computes(smoke_setup, name):
     work = bench.required_work(name, b, n, pseudo_label_rotations=config.pseudo_label_rotations)
     assert Counter(found["fwd"]) == Counter(nb for _, nb in work), (name, found, work)
     assert Counter(found["dw"]) == Counter(nb for kind, nb in work if kind == "fwdbwd"), (name, found, work)
+    # Without the stretch branch (a batch of mid-sized scenes), what always runs.
+    always = _first_layer_convs(jaxpr, {"fwd": [], "dw": []}, into_conds=False)
+    work = bench.required_work(name, b, n, pseudo_label_rotations=config.pseudo_label_rotations, stretch_taken=False)
+    assert Counter(always["fwd"]) == Counter(nb for _, nb in work), (name, always, work)
 
 
 # ------------------------------------------------------------------- profile attribution
@@ -315,11 +322,16 @@ def test_grid_knn_equals_numpy_brute_force(height, width):
     assert pointcloud._tile_edge(height, width) == (16 if height * width > 512 * 64 else 8)
 
 
-def test_shifted_max_pool_equals_the_model_pool():
-    x = jax.random.normal(jax.random.PRNGKey(0), (2, 8, 16, 3))
-    np.testing.assert_allclose(jax.jit(bench._max_pool_shifted)(x), jax.jit(antialiased_max_pool)(x), atol=1e-6)
-    grad = jax.jit(jax.grad(lambda x: jnp.sum(bench._max_pool_shifted(x) ** 2)))(x)
-    assert np.isfinite(np.asarray(grad)).all()
+def test_reduce_window_variant_is_the_model_max_pool():
+    # The xla section's maxpool_reduce_window variant must compute what model.max_pool_3x3
+    # does, values and gradient, or its timing compares different networks.
+    from pcal_jax.model import max_pool_3x3
+
+    x = jnp.round(jax.random.normal(jax.random.PRNGKey(0), (2, 8, 16, 3)), 1)  # with ties
+    np.testing.assert_array_equal(jax.jit(bench._max_pool_reduce_window)(x), jax.jit(max_pool_3x3)(x))
+    g = jax.random.normal(jax.random.PRNGKey(1), x.shape)
+    grads = [jax.jit(jax.grad(lambda x, f=f: jnp.sum(f(x) * g)))(x) for f in (bench._max_pool_reduce_window, max_pool_3x3)]
+    np.testing.assert_allclose(grads[0], grads[1], atol=1e-6)
 
 
 # ------------------------------------------------------------------- PyTorch reference

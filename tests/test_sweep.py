@@ -142,3 +142,23 @@ def test_scale_gap_recovers_a_known_global_scale():
     valid = depths > 0
     np.testing.assert_allclose(gap["MAE"], np.abs(0.5 * depths - depths)[valid].mean(), rtol=1e-5)
     assert gap["MAE_scaled"] < 1e-5 and abs(gap["median_ratio"] - 2.0) < 1e-5
+
+
+def test_view_bias_is_one_for_a_network_that_reads_true_depth_off_rotated_views():
+    # Pure-yaw views (no translation): the view shows the same surfaces at the same ranges,
+    # so an exact network predicts each view at the scale of its splatted geometry.
+    from types import SimpleNamespace
+
+    import analytic
+    from experiments import diagnose
+    from pcal_jax import adapt
+
+    depth = np.stack([analytic.render_box_room(16, 32, np.zeros(3), np.array([-2.0, -1.5, -1.2]), np.array([2.5, 2.0, 1.3]))
+                      for _ in range(2)]).astype(np.float32)
+    images = np.repeat((depth / 10.0)[..., None], 3, axis=-1)
+    model = SimpleNamespace(apply=lambda variables, x, train: x[..., 0] * 10.0)
+    runner = SimpleNamespace(variables={"params": {}, "batch_stats": {}}, predict=adapt.make_predict(model))
+    config = adapt.AdaptConfig(num_views=3, max_translation=0.0, fill_view_holes=False)
+    bias = diagnose.view_bias(runner, SimpleNamespace(images=images, depths=depth), config)
+    assert abs(bias["median_ratio"] - 1.0) < 0.01, bias
+    assert bias["q25"] <= bias["median_ratio"] <= bias["q75"]
