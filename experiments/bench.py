@@ -5,7 +5,7 @@ Examples::
     python -m experiments.bench                                   # default preset, default sections
     python -m experiments.bench --preset paper                    # 256×512, full-width UNet (slow)
     python -m experiments.bench --sections step --methods ours,flip
-    python -m experiments.bench --sections subsample,adapt,xla,torch   # the opt-in studies
+    python -m experiments.bench --sections subsample,adapt,xla,torch,maxpool   # the opt-in studies
     python -m experiments.bench --preset paper --sections step \
         --xla-flags=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED
 
@@ -35,8 +35,10 @@ Sections (``--sections``, comma-separated; ``all`` = every one):
 * ``subsample`` — accuracy of the M-point Chamfer/normal losses against the full-resolution
   value (the source network's real predictions, when its checkpoint is available).
 * ``adapt`` — adapted MAE vs M (``ours``, online protocol on the target split).
-* ``xla`` — the network under XLA CPU flags / bf16 / a cheaper max-pool, against the baseline.
+* ``xla`` — the network under XLA CPU flags / bf16 / XLA's reduce-window max-pool, against the baseline.
 * ``torch`` — a faithful PyTorch version of the same UNet (optional: skipped without torch).
+* ``maxpool`` — the network's fwd+bwd with ``model.max_pool_3x3`` vs XLA's reduce-window max,
+  interleaved in one process (what the shifted-slice pool saves).
 
 Required network work (what each method cannot avoid computing; B images, N_aug views):
 ``REQUIRED_WORK`` below, e.g. ours = one forward+backward on the B images, one on the B·N
@@ -72,7 +74,7 @@ BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 _BLOCK_RE = re.compile(r"<!-- bench:block (\S+) -->\n(.*?)<!-- bench:endblock -->\n?", re.S)
 _RESULT_TAG = "BENCH_RESULT "
 
-SECTIONS = ("step", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch")
+SECTIONS = ("step", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "maxpool")
 DEFAULT_SECTIONS = ("step", "knn", "scaling", "devices")
 
 # ---------------------------------------------------------------------------------------
@@ -1151,8 +1153,50 @@ def task_torch(task: Mapping[str, Any]) -> Dict[str, Any]:
             "output_scale": float(np.max(np.abs(flax_out)))}
 
 
+def task_maxpool(task: Mapping[str, Any]) -> Dict[str, Any]:
+    """The network's fwd+bwd with ``model.max_pool_3x3`` vs XLA's reduce-window max, interleaved.
+
+    Both programs are compiled in this one process (the pool is looked up when the UNet is
+    traced) and timed alternately, so load drifts hit both alike; the gradients must agree.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from pcal_jax import model as model_lib
+
+    preset = _bench_presets()[task["preset"]]
+    model = model_lib.make_model(preset.model)
+    height, width = model.config.resolution
+    variables = network_variables(model, depth_bias=BRANCH_BIAS["none"])
+    repeats = int(task.get("repeats", preset.repeats))
+    images_all, _ = rendered_batch(1, height, width, seed=500)
+    slices = model_lib.max_pool_3x3
+    rows = []
+    for nb in task.get("batches", preset.network_batches):
+        images = jnp.asarray(np.repeat(images_all, nb, axis=0))
+        compiled = {}
+        for name, pool in (("reduce_window", _max_pool_reduce_window), ("slices", slices)):
+            model_lib.max_pool_3x3 = pool
+            try:
+                nets = network_functions(model, variables)
+                compiled[name], _ = _compile(nets["fwdbwd"], variables["params"], images)
+            finally:
+                model_lib.max_pool_3x3 = slices
+        grads = {name: _block(fn(variables["params"], images)) for name, fn in compiled.items()}
+        leaves = [jax.tree_util.tree_leaves(grads[n]) for n in ("reduce_window", "slices")]
+        scale = max(float(jnp.max(jnp.abs(a))) for a in leaves[0])
+        diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*leaves))
+        times = {name: [] for name in compiled}
+        for _ in range(repeats):
+            for name, fn in compiled.items():
+                times[name].append(_timed(fn, variables["params"], images))
+        rows.append({"batch": nb, "reduce_window_s": _median(times["reduce_window"]),
+                     "slices_s": _median(times["slices"]), "grad_rel_diff": diff / scale if scale > 0 else diff})
+    return {"rows": rows, "repeats": repeats}
+
+
 TASKS = {"step": task_step, "knn": task_knn, "subsample": task_subsample, "adapt": task_adapt,
-         "devices": task_devices, "network": task_network, "torch": task_torch}
+         "devices": task_devices, "network": task_network, "torch": task_torch, "maxpool": task_maxpool}
 
 
 def _child_main(spec: str) -> int:
@@ -1509,6 +1553,21 @@ def machine_line() -> str:
     return f"{cpu}; jax {jax.__version__}; default device {dev.platform}:{dev.device_kind}"
 
 
+def render_maxpool(results, preset) -> str:
+    ok = [r for r in results if "error" not in r]
+    text = ""
+    for r in ok:
+        rows = [[row["batch"], _fmt_s(row["reduce_window_s"]), _fmt_s(row["slices_s"]),
+                 f"{row['reduce_window_s'] / row['slices_s']:.2f}×", f"{row['grad_rel_diff']:.1e}"] for row in r["rows"]]
+        text += (f"The UNet's fwd+bwd (gradient w.r.t. the parameters, eval-mode BatchNorm) with the 3×3 stride-1 "
+                 f"max of its anti-aliased pools as XLA's reduce-window (`flax.linen.max_pool`, whose gradient "
+                 f"is a select-and-scatter) and as `model.max_pool_3x3` (maxima of shifted slices, the gradient to "
+                 f"each window's first maximum); both compiled in one process and timed alternately, medians of "
+                 f"{r['repeats']} calls each. Gradient difference: max |Δ| over the parameters / max |gradient|.\n\n"
+                 + _table(["batch", "reduce-window", "shifted slices", "speed-up", "gradient difference"], rows))
+    return text + _errors(results)
+
+
 # ---------------------------------------------------------------------------------------
 # Plans: which children a section runs.
 # ---------------------------------------------------------------------------------------
@@ -1579,16 +1638,20 @@ def section_tasks(section: str, preset: BenchPreset, methods: Sequence[str], rep
                 for r in range(XLA_ROUNDS) for v, flags in XLA_VARIANTS]
     if section == "torch":
         return [({**base, "kind": "torch"}, {})]
+    if section == "maxpool":
+        return [({**base, "kind": "maxpool"}, {})]
     raise KeyError(section)
 
 
 RENDER = {"step": render_step, "knn": render_knn, "scaling": render_scaling, "devices": render_devices,
-          "subsample": render_subsample, "adapt": render_adapt, "xla": render_xla, "torch": render_torch}
+          "subsample": render_subsample, "adapt": render_adapt, "xla": render_xla, "torch": render_torch,
+          "maxpool": render_maxpool}
 
 TITLES = {"step": "adapt_step per method, the network alone, overhead", "knn": "KD-free kNN / Chamfer vs points per cloud",
           "scaling": "scaling with batch size and N_aug", "devices": "data-parallel scaling (jax.sharding)",
           "subsample": "subsampled Chamfer/normal vs full resolution", "adapt": "adapted MAE vs M",
-          "xla": "XLA CPU flags and variants (the network alone)", "torch": "PyTorch reference UNet (oneDNN)"}
+          "xla": "XLA CPU flags and variants (the network alone)", "torch": "PyTorch reference UNet (oneDNN)",
+          "maxpool": "max-pool as shifted slices vs reduce-window (the network alone)"}
 
 
 def run_section(section: str, preset: BenchPreset, methods: Sequence[str], *, repeats: Optional[int] = None,

@@ -155,19 +155,27 @@ def max_pool_3x3(x: Array) -> Array:
     maxima of shifted slices: XLA's CPU reduce-window/select-and-scatter pair ran 4–9× slower
     than these elementwise passes (``BENCHMARKS.md``, "max-pool").
     """
-    return _max_pool_3x3_fwd(x)[0]
+    return _pool_3x3(x)[1]
 
 
-def _max_pool_3x3_fwd(x: Array):
+def _pool_3x3(x: Array) -> Tuple[Array, Array]:
+    """(−inf-padded input (B, H+2, W+2, C), 3×3 maxima (B, H, W, C))."""
     height, width = x.shape[1:3]
     padded = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (0, 0)), constant_values=-jnp.inf)
     rows = jnp.maximum(jnp.maximum(padded[:, :, 0:width], padded[:, :, 1:width + 1]), padded[:, :, 2:width + 2])
     pooled = jnp.maximum(jnp.maximum(rows[:, 0:height], rows[:, 1:height + 1]), rows[:, 2:height + 2])
-    return pooled, (padded, pooled)
+    return padded, pooled
 
 
-def _max_pool_3x3_bwd(residuals, grad):
-    padded, pooled = residuals
+def _max_pool_3x3_fwd(x: Array):
+    # Only the input is kept for the backward pass (the maxima are recomputed there, a few
+    # elementwise passes): at the paper preset the pools' inputs are among the largest
+    # activations, and keeping padded copies and outputs too would raise the step's peak memory.
+    return _pool_3x3(x)[1], x
+
+
+def _max_pool_3x3_bwd(x, grad):
+    padded, pooled = _pool_3x3(x)
     height, width = pooled.shape[1:3]
     taken = jnp.zeros(pooled.shape, bool)
     grad_padded = jnp.zeros(padded.shape, grad.dtype)

@@ -358,3 +358,15 @@ def test_torch_unet_computes_the_flax_unet():
     with torch.no_grad():
         got = net(torch.from_numpy(images).permute(0, 3, 1, 2).contiguous()).numpy()
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
+def test_maxpool_section_compares_the_same_network_both_ways():
+    result = bench.task_maxpool({"preset": "smoke", "batches": [2], "repeats": 1})
+    (row,) = result["rows"]
+    assert row["grad_rel_diff"] < 1e-5, row  # the same gradient: a timing of the same network
+    assert row["reduce_window_s"] > 0 and row["slices_s"] > 0
+    from pcal_jax import model as model_lib
+
+    assert model_lib.max_pool_3x3 is not bench._max_pool_reduce_window  # restored after the task
+    text = bench.render_maxpool([result], bench._bench_presets()["smoke"])
+    assert "| 2 |" in text and "speed-up" in text
