@@ -5,7 +5,7 @@ Examples::
     python -m experiments.bench                                   # default preset, default sections
     python -m experiments.bench --preset paper                    # 256×512, full-width UNet (slow)
     python -m experiments.bench --sections step --methods ours,flip
-    python -m experiments.bench --sections subsample,adapt,xla,torch,maxpool   # the opt-in studies
+    python -m experiments.bench --sections subsample,adapt,xla,torch,maxpool,ynn   # the opt-in studies
     python -m experiments.bench --preset paper --sections step \
         --xla-flags=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED
 
@@ -39,6 +39,8 @@ Sections (``--sections``, comma-separated; ``all`` = every one):
 * ``torch`` — a faithful PyTorch version of the same UNet (optional: skipped without torch).
 * ``maxpool`` — the network's fwd+bwd with ``model.max_pool_3x3`` vs XLA's reduce-window max,
   interleaved in one process (what the shifted-slice pool saves).
+* ``ynn`` — the network's fwd and fwd+bwd at the step's batch sizes compiled with XLA's default
+  options vs ``adapt.step_compiler_options()`` (CPU: YNNPACK fusions off), interleaved.
 
 Required network work (what each method cannot avoid computing; B images, N_aug views):
 ``REQUIRED_WORK`` below, e.g. ours = one forward+backward on the B images, one on the B·N
@@ -74,7 +76,7 @@ BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 _BLOCK_RE = re.compile(r"<!-- bench:block (\S+) -->\n(.*?)<!-- bench:endblock -->\n?", re.S)
 _RESULT_TAG = "BENCH_RESULT "
 
-SECTIONS = ("step", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "maxpool")
+SECTIONS = ("step", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "maxpool", "ynn")
 DEFAULT_SECTIONS = ("step", "knn", "scaling", "devices")
 
 # ---------------------------------------------------------------------------------------
@@ -97,8 +99,10 @@ class BenchPreset:
     devices: device counts of the devices section.
     network_batches: batch sizes of the xla section.
     torch_batches: batch sizes of the torch section.
-    step_compiler_options: XLA options of the steps (the paper preset: the memory-minimising
-      scheduler, ``adapt.MEMORY_OPTIMIZED_SCHEDULER`` — same values, ≈ 1.1 GB less XLA temp).
+    step_compiler_options: XLA options of the steps and of the network-alone programs they are
+      compared with; None: the project's defaults (``adapt.step_compiler_options()``); the paper
+      preset adds the memory-minimising scheduler (``adapt.MEMORY_OPTIMIZED_SCHEDULER`` — same
+      values, ≈ 1.1 GB less XLA temp).
     """
 
     name: str
@@ -116,8 +120,8 @@ class BenchPreset:
     torch_batches: Tuple[int, ...]
     timeout_s: int
     # XLA options the steps are compiled with (``adapt.make_adapt_step(compiler_options=...)``),
-    # as (name, value) pairs; empty: XLA's defaults.
-    step_compiler_options: Tuple[Tuple[str, str], ...] = ()
+    # as (name, value) pairs; None: the project's defaults; empty: XLA's own defaults.
+    step_compiler_options: Optional[Tuple[Tuple[str, str], ...]] = None
 
 
 ALL_METHODS = ("no_adaptation", "bn_stats", "tent", "flip", "mask", "photometric", "pseudo_label",
@@ -126,7 +130,7 @@ ALL_METHODS = ("no_adaptation", "bn_stats", "tent", "flip", "mask", "photometric
 
 def _bench_presets() -> Dict[str, BenchPreset]:
     from experiments.configs import get_config
-    from pcal_jax.adapt import MEMORY_OPTIMIZED_SCHEDULER
+    from pcal_jax.adapt import MEMORY_OPTIMIZED_SCHEDULER, step_compiler_options
 
     default_adapt = get_config("default").adapt
     # The issue's paper setting: batch 4, one synthetic view shared by Chamfer and normal
@@ -148,7 +152,7 @@ def _bench_presets() -> Dict[str, BenchPreset]:
                              subsample_points=(1024, 4096, 16384),
                              scaling_batches=(1, 4), scaling_views=(1,), devices=(1, 2),
                              network_batches=(1,), torch_batches=(1, 4), timeout_s=3600,
-                             step_compiler_options=tuple(MEMORY_OPTIMIZED_SCHEDULER.items())),
+                             step_compiler_options=tuple(step_compiler_options(MEMORY_OPTIMIZED_SCHEDULER).items())),
     }
 
 
@@ -265,10 +269,11 @@ def _timed(fn: Callable, *args) -> float:
     return time.perf_counter() - start
 
 
-def _compile(jitted, *args) -> Tuple[Any, float]:
-    """(compiled executable, lower + compile seconds)."""
+def _compile(jitted, *args, options: Optional[Mapping[str, Any]] = None) -> Tuple[Any, float]:
+    """(compiled executable, lower + compile seconds); ``options``: XLA compiler options."""
     start = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
+    lowered = jitted.lower(*args)
+    compiled = lowered.compile(compiler_options=dict(options)) if options else lowered.compile()
     return compiled, time.perf_counter() - start
 
 
@@ -562,8 +567,9 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
               for br in branches}
     rss_setup = peak_rss_mb()
 
-    options = dict(task.get("compiler_options", preset.step_compiler_options))
-    step = adapt.make_adapt_step(method, model, config, compiler_options=options or None)
+    spec = task.get("compiler_options", preset.step_compiler_options)
+    options = adapt.step_compiler_options() if spec is None else dict(spec)
+    step = adapt.make_adapt_step(method, model, config, compiler_options=options)
     first_state = states[branches[0]]
     compiled, compile_s = _compile(step, first_state, batch, key)
     out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "M": config.num_points,
@@ -591,7 +597,8 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
         images = jnp.asarray(rng.uniform(size=(nb, height, width, 3)).astype(np.float32))
         params = first_state.ref_params if kind == "ref" else first_state.params
         net_args[(kind, nb)] = (params, images)
-        net_compiled[(kind, nb)], _ = _compile(nets[kind], params, images)
+        # The network alone is compiled as the step is: the overhead compares like with like.
+        net_compiled[(kind, nb)], _ = _compile(nets[kind], params, images, options=options)
         _block(net_compiled[(kind, nb)](params, images))
 
     step_times: Dict[str, List[float]] = {br: [] for br in branches}
@@ -1153,13 +1160,30 @@ def task_torch(task: Mapping[str, Any]) -> Dict[str, Any]:
             "output_scale": float(np.max(np.abs(flax_out)))}
 
 
+def _interleaved_ab(programs: Mapping[str, Any], args: Sequence[Any], repeats: int) -> Dict[str, Any]:
+    """Median seconds of each compiled program on ``args``, timed alternately, and how far apart
+    their outputs are: {"<name>_s": ..., "rel_diff": max |Δ| / max |output|} (two programs)."""
+    import jax
+    import jax.numpy as jnp
+
+    outs = [jax.tree_util.tree_leaves(_block(fn(*args))) for fn in programs.values()]
+    scale = max(float(jnp.max(jnp.abs(a))) for a in outs[0])
+    diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*outs))
+    times: Dict[str, List[float]] = {name: [] for name in programs}
+    for _ in range(repeats):  # alternately: load drifts hit every program alike
+        for name, fn in programs.items():
+            times[name].append(_timed(fn, *args))
+    row = {f"{name}_s": _median(ts) for name, ts in times.items()}
+    row["rel_diff"] = diff / scale if scale > 0 else diff
+    return row
+
+
 def task_maxpool(task: Mapping[str, Any]) -> Dict[str, Any]:
     """The network's fwd+bwd with ``model.max_pool_3x3`` vs XLA's reduce-window max, interleaved.
 
     Both programs are compiled in this one process (the pool is looked up when the UNet is
     traced) and timed alternately, so load drifts hit both alike; the gradients must agree.
     """
-    import jax
     import jax.numpy as jnp
 
     from pcal_jax import model as model_lib
@@ -1182,21 +1206,49 @@ def task_maxpool(task: Mapping[str, Any]) -> Dict[str, Any]:
                 compiled[name], _ = _compile(nets["fwdbwd"], variables["params"], images)
             finally:
                 model_lib.max_pool_3x3 = slices
-        grads = {name: _block(fn(variables["params"], images)) for name, fn in compiled.items()}
-        leaves = [jax.tree_util.tree_leaves(grads[n]) for n in ("reduce_window", "slices")]
-        scale = max(float(jnp.max(jnp.abs(a))) for a in leaves[0])
-        diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*leaves))
-        times = {name: [] for name in compiled}
-        for _ in range(repeats):
-            for name, fn in compiled.items():
-                times[name].append(_timed(fn, variables["params"], images))
-        rows.append({"batch": nb, "reduce_window_s": _median(times["reduce_window"]),
-                     "slices_s": _median(times["slices"]), "grad_rel_diff": diff / scale if scale > 0 else diff})
+        row = _interleaved_ab(compiled, (variables["params"], images), repeats)
+        rows.append({"batch": nb, "grad_rel_diff": row.pop("rel_diff"), **row})
     return {"rows": rows, "repeats": repeats}
 
 
+def task_ynn(task: Mapping[str, Any]) -> Dict[str, Any]:
+    """The network under XLA's default options vs the project's step options, interleaved.
+
+    At the batches a step of ``ours`` runs the network at (B images, B·N_aug views): forward and
+    fwd+bwd, each compiled from one lowering twice (``compiler_options`` {} and
+    ``adapt.step_compiler_options()``: on CPU, YNNPACK fusions off) and timed alternately.
+    """
+    import jax.numpy as jnp
+
+    from pcal_jax import adapt
+    from pcal_jax import model as model_lib
+
+    preset = _bench_presets()[task["preset"]]
+    model = model_lib.make_model(preset.model)
+    height, width = model.config.resolution
+    variables = network_variables(model, depth_bias=BRANCH_BIAS["none"])
+    repeats = int(task.get("repeats", preset.repeats))
+    cfg = preset.adapt
+    batches = task.get("batches", sorted({cfg.batch_size, cfg.batch_size * cfg.num_views}))
+    options = adapt.step_compiler_options()
+    images_all, _ = rendered_batch(1, height, width, seed=500)
+    nets = network_functions(model, variables)
+    rows = []
+    for nb in batches:
+        images = jnp.asarray(np.repeat(images_all, nb, axis=0))
+        for kind in ("fwd", "fwdbwd"):
+            lowered = nets[kind].lower(variables["params"], images)
+            compiled = {"xla_default": lowered.compile(),
+                        "project": lowered.compile(compiler_options=options) if options else lowered.compile()}
+            counts = {name: c.as_text().count("__ynn_fusion") for name, c in compiled.items()}
+            row = _interleaved_ab(compiled, (variables["params"], images), repeats)
+            rows.append({"batch": nb, "kind": kind, "ynn_fusions": counts, **row})
+    return {"rows": rows, "repeats": repeats, "options": options}
+
+
 TASKS = {"step": task_step, "knn": task_knn, "subsample": task_subsample, "adapt": task_adapt,
-         "devices": task_devices, "network": task_network, "torch": task_torch, "maxpool": task_maxpool}
+         "devices": task_devices, "network": task_network, "torch": task_torch, "maxpool": task_maxpool,
+         "ynn": task_ynn}
 
 
 def _child_main(spec: str) -> int:
@@ -1340,7 +1392,8 @@ def _options_note(results: Sequence[Mapping[str, Any]]) -> str:
     if not used:
         return ""
     text = "; ".join(", ".join(f"`{k}={v}`" for k, v in json.loads(u).items()) for u in used)
-    return f" Steps compiled with the XLA options {text} (`adapt.make_adapt_step(compiler_options=...)`)."
+    return (f" Steps, and the network-alone programs they are compared with, compiled with the XLA options "
+            f"{text} (`adapt.make_adapt_step(compiler_options=...)`; `adapt.step_compiler_options()` when none is given).")
 
 
 def render_knn(results, preset) -> str:
@@ -1568,6 +1621,24 @@ def render_maxpool(results, preset) -> str:
     return text + _errors(results)
 
 
+def render_ynn(results, preset) -> str:
+    ok = [r for r in results if "error" not in r]
+    text = ""
+    for r in ok:
+        options = ", ".join(f"`{k}={v}`" for k, v in r["options"].items()) or "(none: not on CPU)"
+        rows = [[row["kind"], row["batch"], _fmt_s(row["xla_default_s"]), _fmt_s(row["project_s"]),
+                 f"{row['xla_default_s'] / row['project_s']:.2f}×", f"{row['rel_diff']:.1e}",
+                 f"{row['ynn_fusions']['xla_default']} / {row['ynn_fusions']['project']}"] for row in r["rows"]]
+        text += (f"The UNet (eval-mode BatchNorm; fwd+bwd: gradient w.r.t. the parameters) at the batch sizes a "
+                 f"step of `ours` runs it at, one lowering compiled twice: with XLA's default options and with "
+                 f"the project's step options {options} (`adapt.step_compiler_options()`, what "
+                 f"`make_adapt_step` and pretraining use); timed alternately, medians of {r['repeats']} calls each. "
+                 f"Difference: max |Δ| of the outputs / max |output|.\n\n"
+                 + _table(["evaluation", "batch", "XLA defaults", "project options", "speed-up", "difference",
+                           "YNN fusions (default / project)"], rows))
+    return text + _errors(results)
+
+
 # ---------------------------------------------------------------------------------------
 # Plans: which children a section runs.
 # ---------------------------------------------------------------------------------------
@@ -1640,18 +1711,21 @@ def section_tasks(section: str, preset: BenchPreset, methods: Sequence[str], rep
         return [({**base, "kind": "torch"}, {})]
     if section == "maxpool":
         return [({**base, "kind": "maxpool"}, {})]
+    if section == "ynn":
+        return [({**base, "kind": "ynn"}, {})]
     raise KeyError(section)
 
 
 RENDER = {"step": render_step, "knn": render_knn, "scaling": render_scaling, "devices": render_devices,
           "subsample": render_subsample, "adapt": render_adapt, "xla": render_xla, "torch": render_torch,
-          "maxpool": render_maxpool}
+          "maxpool": render_maxpool, "ynn": render_ynn}
 
 TITLES = {"step": "adapt_step per method, the network alone, overhead", "knn": "KD-free kNN / Chamfer vs points per cloud",
           "scaling": "scaling with batch size and N_aug", "devices": "data-parallel scaling (jax.sharding)",
           "subsample": "subsampled Chamfer/normal vs full resolution", "adapt": "adapted MAE vs M",
           "xla": "XLA CPU flags and variants (the network alone)", "torch": "PyTorch reference UNet (oneDNN)",
-          "maxpool": "max-pool as shifted slices vs reduce-window (the network alone)"}
+          "maxpool": "max-pool as shifted slices vs reduce-window (the network alone)",
+          "ynn": "YNNPACK fusions on/off: XLA's default options vs the project's step options (the network alone)"}
 
 
 def run_section(section: str, preset: BenchPreset, methods: Sequence[str], *, repeats: Optional[int] = None,

@@ -52,6 +52,7 @@ from flax import serialization
 from experiments import REPO_ROOT, enable_compilation_cache
 from pcal_jax import checkpoint as ckpt_lib
 from pcal_jax import io, sphere
+from pcal_jax.adapt import step_compiler_options
 from pcal_jax.metrics import aggregate, batch_depth_metrics, format_table
 from pcal_jax.model import MODEL_PRESETS, ModelConfig, UNet, init_variables, make_model
 
@@ -254,7 +255,7 @@ def _train_step_fn(model_config: ModelConfig, config: TrainConfig):
         new_state = TrainState(state.step + 1, params, batch_stats, opt_state)
         return new_state, {"loss": loss, "grad_norm": optax.tree.norm(grads)}
 
-    return jax.jit(step, donate_argnums=0)
+    return jax.jit(step, donate_argnums=0, compiler_options=step_compiler_options() or None)
 
 
 @functools.lru_cache(maxsize=8)

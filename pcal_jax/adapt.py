@@ -43,6 +43,8 @@ __all__ = [
     "init_state",
     "make_adapt_step",
     "make_predict",
+    "step_compiler_options",
+    "MEMORY_OPTIMIZED_SCHEDULER",
     "Protocol",
     "PROTOCOLS",
     "run_protocol",
@@ -299,9 +301,14 @@ def make_adapt_step(method, model, config: AdaptConfig, *, compiler_options: Opt
     scalar ``loss``, ``skipped`` (1 if this update was skipped as non-finite) and the
     method's own terms.
 
-    ``compiler_options``: XLA options for compiling this step alone (``jax.jit``'s), e.g.
-    ``MEMORY_OPTIMIZED_SCHEDULER`` (same values; at the paper preset ≈ 1.1 GB less temporary
-    memory, ``python -m experiments.bench --preset paper --sections step``). None: XLA's defaults.
+    ``compiler_options``: XLA options for compiling this step alone (``jax.jit``'s). None: the
+    project's defaults, ``step_compiler_options()`` (on CPU, XLA's YNNPACK fusions off); a
+    mapping is passed as it is (``{}``: XLA's own defaults), e.g.
+    ``step_compiler_options(MEMORY_OPTIMIZED_SCHEDULER)`` (same values; at the paper preset
+    ≈ 1.1 GB less temporary memory, ``python -m experiments.bench --preset paper --sections step``).
+    JAX accepts compiler options only on a top-level jit: to trace the step inside your own
+    ``jax.jit``/``lax.scan``/``make_jaxpr``, build it with ``compiler_options={}`` (the same
+    computation; its speed then follows the outer jit's options).
     """
     from pcal_jax.methods import LossInputs  # methods imports adapt's config; avoid a cycle
 
@@ -360,12 +367,33 @@ def make_adapt_step(method, model, config: AdaptConfig, *, compiler_options: Opt
         logs["skipped"] = (~ok).astype(jnp.int32)
         return new_state, logs
 
-    return jax.jit(step, compiler_options=dict(compiler_options) if compiler_options else None)
+    options = step_compiler_options() if compiler_options is None else dict(compiler_options)
+    return jax.jit(step, compiler_options=options or None)
 
 
-# ``make_adapt_step(..., compiler_options=MEMORY_OPTIMIZED_SCHEDULER)``: XLA's memory-minimising
-# scheduler on CPU, for this step only (the same program, ordered to keep fewer buffers alive).
+# ``make_adapt_step(..., compiler_options=step_compiler_options(MEMORY_OPTIMIZED_SCHEDULER))``:
+# XLA's memory-minimising scheduler on CPU, for this step only (the same program, ordered to keep
+# fewer buffers alive).
 MEMORY_OPTIMIZED_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED"}
+
+# XLA:CPU (jaxlib 0.10) hands convolutions and the elementwise ops around them to YNNPACK
+# fusions by default. For training programs (a forward and its backward) XLA's own kernels are
+# faster from a few images up: the paper-preset UNet's fwd+bwd at batch 4 took 12.0 s with the
+# fusions and 6.1 s without, the default preset's at batch 10 197 → 154 ms, at batch 1 the same
+# (gradients equal to 1e-6 relative; BENCHMARKS.md, "YNNPACK fusions"). A lone small forward is
+# the exception (default preset, batch 1: 5.8 ms with, 8.1 ms without), so evaluation keeps XLA's
+# defaults and only the gradient steps use these options.
+CPU_TRAINING_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+def step_compiler_options(extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+    """XLA options the project compiles its gradient steps with, plus ``extra`` (which wins).
+
+    On CPU: ``CPU_TRAINING_COMPILER_OPTIONS``; on other backends nothing of ours.
+    """
+    options = dict(CPU_TRAINING_COMPILER_OPTIONS) if jax.default_backend() == "cpu" else {}
+    options.update(extra or {})
+    return options
 
 
 def _bn_statistics_update(forward, state: AdaptState, images: Array, flax_momentum: float, config: AdaptConfig):

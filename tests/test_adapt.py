@@ -202,3 +202,26 @@ def test_missing_requirement_is_a_clear_error(setup):
     with pytest.raises(KeyError, match="source_images"):
         step(adapt.init_state(method, variables, CONFIG), {"images": batch["images"], "weights": batch["weights"]},
              jax.random.PRNGKey(0))
+
+
+def test_steps_compile_without_ynnpack_fusions_on_cpu_and_compute_the_same(setup):
+    """The project's step options (CPU: YNNPACK fusions off) change speed, not the update."""
+    if jax.default_backend() != "cpu":
+        pytest.skip("the options are CPU-only")
+    model, variables, batch = setup
+    method = get_method("gt_training")
+    state0 = adapt.init_state(method, variables, CONFIG)
+    key = jax.random.PRNGKey(3)
+    ours = adapt.make_adapt_step(method, model, CONFIG)
+    plain = adapt.make_adapt_step(method, model, CONFIG, compiler_options={})
+    ours_text = ours.lower(state0, batch, key).compile().as_text()
+    plain_text = plain.lower(state0, batch, key).compile().as_text()
+    assert "__ynn_fusion" not in ours_text
+    if "__ynn_fusion" not in plain_text:
+        pytest.skip("this XLA emits no YNNPACK fusions by default: nothing to compare")
+    a, _ = ours(state0, batch, key)
+    b, _ = plain(state0, batch, key)
+    for x, y in zip(jax.tree_util.tree_leaves(a.params), jax.tree_util.tree_leaves(b.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+    assert adapt.step_compiler_options({"xla_cpu_scheduler_type": "X"}) == {
+        **adapt.CPU_TRAINING_COMPILER_OPTIONS, "xla_cpu_scheduler_type": "X"}

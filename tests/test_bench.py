@@ -159,7 +159,7 @@ def test_required_work_is_what_the_step_computes(smoke_setup, name):
     for key in method.requires:
         batch[key] = jnp.zeros((b, h, w, 3)) if key.endswith("images") else jnp.ones((b, h, w))
     state = adapt.init_state(method, variables, config)
-    step = adapt.make_adapt_step(method, model, config)
+    step = adapt.make_adapt_step(method, model, config, compiler_options={})  # {}: nestable in make_jaxpr
     jaxpr = jax.make_jaxpr(step)(state, batch, jax.random.PRNGKey(0)).jaxpr
     found = _first_layer_convs(jaxpr, {"fwd": [], "dw": []})
     work = bench.required_work(name, b, n, pseudo_label_rotations=config.pseudo_label_rotations)
@@ -370,3 +370,14 @@ def test_maxpool_section_compares_the_same_network_both_ways():
     assert model_lib.max_pool_3x3 is not bench._max_pool_reduce_window  # restored after the task
     text = bench.render_maxpool([result], bench._bench_presets()["smoke"])
     assert "| 2 |" in text and "speed-up" in text
+
+
+def test_ynn_section_compiles_one_lowering_both_ways():
+    result = bench.task_ynn({"preset": "smoke", "batches": [2], "repeats": 1})
+    assert [(r["kind"], r["batch"]) for r in result["rows"]] == [("fwd", 2), ("fwdbwd", 2)]
+    for row in result["rows"]:
+        assert row["rel_diff"] < 1e-5, row  # the same network, only the kernels differ
+        assert row["ynn_fusions"]["project"] == 0, row
+        assert row["xla_default_s"] > 0 and row["project_s"] > 0
+    text = bench.render_ynn([result], bench._bench_presets()["smoke"])
+    assert "| fwdbwd | 2 |" in text and "xla_cpu_experimental_ynn_fusion_type" in text
