@@ -5,7 +5,7 @@ Examples::
     python -m experiments.bench                                   # default preset, default sections
     python -m experiments.bench --preset paper                    # 256×512, full-width UNet (slow)
     python -m experiments.bench --sections step --methods ours,flip
-    python -m experiments.bench --sections subsample,adapt,xla,torch,maxpool,ynn   # the opt-in studies
+    python -m experiments.bench --sections subsample,adapt,xla,torch,maxpool,ynn,remat   # opt-in studies
     python -m experiments.bench --preset paper --sections step \
         --xla-flags=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED
 
@@ -41,6 +41,8 @@ Sections (``--sections``, comma-separated; ``all`` = every one):
   interleaved in one process (what the shifted-slice pool saves).
 * ``ynn`` — the network's fwd and fwd+bwd at the step's batch sizes compiled with XLA's default
   options vs ``adapt.step_compiler_options()`` (CPU: YNNPACK fusions off), interleaved.
+* ``remat`` — the gradient of two network passes (ours' shape) with each pass under
+  ``jax.checkpoint`` policies: XLA's temporary memory and time (what rematerialisation would save).
 
 Required network work (what each method cannot avoid computing; B images, N_aug views):
 ``REQUIRED_WORK`` below, e.g. ours = one forward+backward on the B images, one on the B·N
@@ -76,7 +78,7 @@ BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 _BLOCK_RE = re.compile(r"<!-- bench:block (\S+) -->\n(.*?)<!-- bench:endblock -->\n?", re.S)
 _RESULT_TAG = "BENCH_RESULT "
 
-SECTIONS = ("step", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "maxpool", "ynn")
+SECTIONS = ("step", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "maxpool", "ynn", "remat")
 DEFAULT_SECTIONS = ("step", "knn", "scaling", "devices")
 
 # ---------------------------------------------------------------------------------------
@@ -1161,14 +1163,14 @@ def task_torch(task: Mapping[str, Any]) -> Dict[str, Any]:
 
 
 def _interleaved_ab(programs: Mapping[str, Any], args: Sequence[Any], repeats: int) -> Dict[str, Any]:
-    """Median seconds of each compiled program on ``args``, timed alternately, and how far apart
-    their outputs are: {"<name>_s": ..., "rel_diff": max |Δ| / max |output|} (two programs)."""
+    """Median seconds of each compiled program on ``args``, timed alternately, and how far the
+    others' outputs are from the first's: {"<name>_s": ..., "rel_diff": max |Δ| / max |output|}."""
     import jax
     import jax.numpy as jnp
 
     outs = [jax.tree_util.tree_leaves(_block(fn(*args))) for fn in programs.values()]
     scale = max(float(jnp.max(jnp.abs(a))) for a in outs[0])
-    diff = max(float(jnp.max(jnp.abs(a - b))) for a, b in zip(*outs))
+    diff = max(float(jnp.max(jnp.abs(a - b))) for other in outs[1:] for a, b in zip(outs[0], other))
     times: Dict[str, List[float]] = {name: [] for name in programs}
     for _ in range(repeats):  # alternately: load drifts hit every program alike
         for name, fn in programs.items():
@@ -1246,9 +1248,56 @@ def task_ynn(task: Mapping[str, Any]) -> Dict[str, Any]:
     return {"rows": rows, "repeats": repeats, "options": options}
 
 
+def task_remat(task: Mapping[str, Any]) -> Dict[str, Any]:
+    """XLA temporaries and time of two network passes' gradient (ours' shape) under remat policies.
+
+    The loss sums the product of two predictions, the second on images scaled by a stop-gradient
+    of the first (as ours' views depend on D̂), so both passes' activations meet at the loss. Each
+    pass is wrapped in ``jax.checkpoint`` with the policy (``none``: no checkpoint); compiled with
+    the preset's step options, timed alternately.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from pcal_jax import adapt
+    from pcal_jax import model as model_lib
+
+    preset = _bench_presets()[task["preset"]]
+    model = model_lib.make_model(preset.model)
+    height, width = model.config.resolution
+    variables = network_variables(model, depth_bias=BRANCH_BIAS["none"])
+    stats = variables["batch_stats"]
+    repeats = int(task.get("repeats", preset.repeats))
+    nb = int(task.get("batch", preset.adapt.batch_size))
+    spec = preset.step_compiler_options
+    options = adapt.step_compiler_options() if spec is None else dict(spec)
+    rng = np.random.default_rng(0)
+    images = jnp.asarray(rng.uniform(size=(2, nb, height, width, 3)).astype(np.float32))
+
+    def apply(params, x):
+        return model.apply({"params": params, "batch_stats": stats}, x, train=False)
+
+    policies = {"none": None, "dots_saveable": jax.checkpoint_policies.dots_saveable,
+                "nothing_saveable": jax.checkpoint_policies.nothing_saveable}
+    compiled, temp = {}, {}
+    for name, policy in policies.items():
+        fn = apply if policy is None else jax.checkpoint(apply, policy=policy)
+
+        def loss(params, fn=fn):
+            first = fn(params, images[0])
+            second = fn(params, images[1] * jax.lax.stop_gradient(jnp.mean(first)))
+            return jnp.sum(first * second)
+
+        compiled[name], _ = _compile(jax.jit(jax.grad(loss)), variables["params"], options=options)
+        temp[name] = _xla_memory(compiled[name]).get("temp_mb")
+    row = _interleaved_ab(compiled, (variables["params"],), repeats)
+    return {"batch": nb, "repeats": repeats, "options": options, "temp_mb": temp,
+            "time_s": {name: row[f"{name}_s"] for name in policies}, "rel_diff": row["rel_diff"]}
+
+
 TASKS = {"step": task_step, "knn": task_knn, "subsample": task_subsample, "adapt": task_adapt,
          "devices": task_devices, "network": task_network, "torch": task_torch, "maxpool": task_maxpool,
-         "ynn": task_ynn}
+         "ynn": task_ynn, "remat": task_remat}
 
 
 def _child_main(spec: str) -> int:
@@ -1606,37 +1655,56 @@ def machine_line() -> str:
     return f"{cpu}; jax {jax.__version__}; default device {dev.platform}:{dev.device_kind}"
 
 
+def _render_each(results, one: Callable[[Mapping[str, Any]], str]) -> str:
+    """``one(result)`` for every result that ran, then the errors of those that did not."""
+    return "".join(one(r) for r in results if "error" not in r) + _errors(results)
+
+
+def _options_text(options: Mapping[str, Any], empty: str) -> str:
+    return ", ".join(f"`{k}={v}`" for k, v in options.items()) or empty
+
+
 def render_maxpool(results, preset) -> str:
-    ok = [r for r in results if "error" not in r]
-    text = ""
-    for r in ok:
+    def one(r):
         rows = [[row["batch"], _fmt_s(row["reduce_window_s"]), _fmt_s(row["slices_s"]),
                  f"{row['reduce_window_s'] / row['slices_s']:.2f}×", f"{row['grad_rel_diff']:.1e}"] for row in r["rows"]]
-        text += (f"The UNet's fwd+bwd (gradient w.r.t. the parameters, eval-mode BatchNorm) with the 3×3 stride-1 "
-                 f"max of its anti-aliased pools as XLA's reduce-window (`flax.linen.max_pool`, whose gradient "
-                 f"is a select-and-scatter) and as `model.max_pool_3x3` (maxima of shifted slices, the gradient to "
-                 f"each window's first maximum); both compiled in one process and timed alternately, medians of "
-                 f"{r['repeats']} calls each. Gradient difference: max |Δ| over the parameters / max |gradient|.\n\n"
-                 + _table(["batch", "reduce-window", "shifted slices", "speed-up", "gradient difference"], rows))
-    return text + _errors(results)
+        return (f"The UNet's fwd+bwd (gradient w.r.t. the parameters, eval-mode BatchNorm) with the 3×3 stride-1 "
+                f"max of its anti-aliased pools as XLA's reduce-window (`flax.linen.max_pool`, whose gradient "
+                f"is a select-and-scatter) and as `model.max_pool_3x3` (maxima of shifted slices, the gradient to "
+                f"each window's first maximum); both compiled in one process and timed alternately, medians of "
+                f"{r['repeats']} calls each. Gradient difference: max |Δ| over the parameters / max |gradient|.\n\n"
+                + _table(["batch", "reduce-window", "shifted slices", "speed-up", "gradient difference"], rows))
+    return _render_each(results, one)
 
 
 def render_ynn(results, preset) -> str:
-    ok = [r for r in results if "error" not in r]
-    text = ""
-    for r in ok:
-        options = ", ".join(f"`{k}={v}`" for k, v in r["options"].items()) or "(none: not on CPU)"
+    def one(r):
         rows = [[row["kind"], row["batch"], _fmt_s(row["xla_default_s"]), _fmt_s(row["project_s"]),
                  f"{row['xla_default_s'] / row['project_s']:.2f}×", f"{row['rel_diff']:.1e}",
                  f"{row['ynn_fusions']['xla_default']} / {row['ynn_fusions']['project']}"] for row in r["rows"]]
-        text += (f"The UNet (eval-mode BatchNorm; fwd+bwd: gradient w.r.t. the parameters) at the batch sizes a "
-                 f"step of `ours` runs it at, one lowering compiled twice: with XLA's default options and with "
-                 f"the project's step options {options} (`adapt.step_compiler_options()`, what "
-                 f"`make_adapt_step` and pretraining use); timed alternately, medians of {r['repeats']} calls each. "
-                 f"Difference: max |Δ| of the outputs / max |output|.\n\n"
-                 + _table(["evaluation", "batch", "XLA defaults", "project options", "speed-up", "difference",
-                           "YNN fusions (default / project)"], rows))
-    return text + _errors(results)
+        return (f"The UNet (eval-mode BatchNorm; fwd+bwd: gradient w.r.t. the parameters) at the batch sizes a "
+                f"step of `ours` runs it at, one lowering compiled twice: with XLA's default options and with "
+                f"the project's step options {_options_text(r['options'], '(none: not on CPU)')} "
+                f"(`adapt.step_compiler_options()`, what `make_adapt_step` and pretraining use); timed "
+                f"alternately, medians of {r['repeats']} calls each. Difference: max |Δ| of the outputs / max |output|.\n\n"
+                + _table(["evaluation", "batch", "XLA defaults", "project options", "speed-up", "difference",
+                          "YNN fusions (default / project)"], rows))
+    return _render_each(results, one)
+
+
+def render_remat(results, preset) -> str:
+    def one(r):
+        base_t, base_m = r["time_s"]["none"], r["temp_mb"]["none"]
+        rows = [[name, _fmt_mb(r["temp_mb"][name]), _fmt_s(r["time_s"][name]),
+                 f"{r['time_s'][name] / base_t:.2f}×", f"{r['temp_mb'][name] / base_m:.2f}×"]
+                for name in r["time_s"]]
+        return (f"Gradient w.r.t. the parameters of `sum(f(x₁) · f(x₂ · stop_gradient(mean f(x₁))))` — two "
+                f"passes of the UNet at batch {r['batch']} whose activations meet at the loss, as the step of "
+                f"`ours` has them — with each pass under `jax.checkpoint(policy=...)`; compiled with "
+                f"{_options_text(r['options'], 'XLA defaults')}; medians of {r['repeats']} calls, timed "
+                f"alternately; largest gradient difference {r['rel_diff']:.1e} relative.\n\n"
+                + _table(["policy", "XLA temp", "time", "time vs none", "temp vs none"], rows))
+    return _render_each(results, one)
 
 
 # ---------------------------------------------------------------------------------------
@@ -1713,19 +1781,22 @@ def section_tasks(section: str, preset: BenchPreset, methods: Sequence[str], rep
         return [({**base, "kind": "maxpool"}, {})]
     if section == "ynn":
         return [({**base, "kind": "ynn"}, {})]
+    if section == "remat":
+        return [({**base, "kind": "remat"}, {})]
     raise KeyError(section)
 
 
 RENDER = {"step": render_step, "knn": render_knn, "scaling": render_scaling, "devices": render_devices,
           "subsample": render_subsample, "adapt": render_adapt, "xla": render_xla, "torch": render_torch,
-          "maxpool": render_maxpool, "ynn": render_ynn}
+          "maxpool": render_maxpool, "ynn": render_ynn, "remat": render_remat}
 
 TITLES = {"step": "adapt_step per method, the network alone, overhead", "knn": "KD-free kNN / Chamfer vs points per cloud",
           "scaling": "scaling with batch size and N_aug", "devices": "data-parallel scaling (jax.sharding)",
           "subsample": "subsampled Chamfer/normal vs full resolution", "adapt": "adapted MAE vs M",
           "xla": "XLA CPU flags and variants (the network alone)", "torch": "PyTorch reference UNet (oneDNN)",
           "maxpool": "max-pool as shifted slices vs reduce-window (the network alone)",
-          "ynn": "YNNPACK fusions on/off: XLA's default options vs the project's step options (the network alone)"}
+          "ynn": "YNNPACK fusions on/off: XLA's default options vs the project's step options (the network alone)",
+          "remat": "rematerialisation of the network's two passes: XLA temporaries and time"}
 
 
 def run_section(section: str, preset: BenchPreset, methods: Sequence[str], *, repeats: Optional[int] = None,

@@ -96,10 +96,12 @@ def _default() -> SweepConfig:
 
 
 def _paper() -> SweepConfig:
-    # The official settings at 256x512 with the full-width network (hours per table on CPU).
+    # The official settings at 256x512 with the full-width network (hours per table on CPU);
+    # the network's activations are rematerialised (remat_network: same values, less memory).
     return SweepConfig(
         preset="paper", data="paper", model="paper", pretrain_preset="paper",
-        adapt=AdaptConfig(num_views=10, num_points=4096, knn_chunk=1024, batch_size=4, learning_rate=1e-5),
+        adapt=AdaptConfig(num_views=10, num_points=4096, knn_chunk=1024, batch_size=4, learning_rate=1e-5,
+                          remat_network=True),
     )
 
 

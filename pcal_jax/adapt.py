@@ -108,6 +108,11 @@ class AdaptConfig:
     mask_drop_fraction: float = 0.1
     pseudo_label_rotations: int = 4
     eval_before_update: bool = False
+    # Memory, not maths: recompute the network's elementwise activations in the backward pass
+    # (``jax.checkpoint`` with convolution outputs saved) instead of storing them. Same values;
+    # at the paper preset −0.6 GB of XLA temporaries at no measured cost in time
+    # (``python -m experiments.bench --preset paper --sections remat``).
+    remat_network: bool = False
 
     def __post_init__(self):
         if self.batch_size < 1 or self.num_views < 0 or self.epochs < 1:
@@ -315,11 +320,17 @@ def make_adapt_step(method, model, config: AdaptConfig, *, compiler_options: Opt
     bn_mode = _bn_mode(method, config)
 
     def forward(params, batch_stats, images, *, train, features=False):
-        variables = {"params": params, "batch_stats": batch_stats}
-        if train:
-            out, new_vars = model.apply(variables, images, train=True, return_features=features, mutable=["batch_stats"])
-            return out, new_vars["batch_stats"]
-        return model.apply(variables, images, train=False, return_features=features), batch_stats
+        def apply(params, batch_stats, images):
+            variables = {"params": params, "batch_stats": batch_stats}
+            if train:
+                out, new_vars = model.apply(variables, images, train=True, return_features=features,
+                                            mutable=["batch_stats"])
+                return out, new_vars["batch_stats"]
+            return model.apply(variables, images, train=False, return_features=features), batch_stats
+
+        if config.remat_network:
+            apply = jax.checkpoint(apply, policy=jax.checkpoint_policies.dots_saveable)
+        return apply(params, batch_stats, images)
 
     def step(state: AdaptState, batch: Mapping[str, Array], key: Array):
         _check_batch(batch, method)
@@ -378,11 +389,10 @@ MEMORY_OPTIMIZED_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMO
 
 # XLA:CPU (jaxlib 0.10) hands convolutions and the elementwise ops around them to YNNPACK
 # fusions by default. For training programs (a forward and its backward) XLA's own kernels are
-# faster from a few images up: the paper-preset UNet's fwd+bwd at batch 4 took 12.0 s with the
-# fusions and 6.1 s without, the default preset's at batch 10 197 → 154 ms, at batch 1 the same
-# (gradients equal to 1e-6 relative; BENCHMARKS.md, "YNNPACK fusions"). A lone small forward is
-# the exception (default preset, batch 1: 5.8 ms with, 8.1 ms without), so evaluation keeps XLA's
-# defaults and only the gradient steps use these options.
+# faster from a few images up: the paper-preset UNet's fwd+bwd at batch 4 14.9 s with the fusions,
+# 6.7 s without; the default preset's at batch 10 191 → 177 ms, at batch 1 the same (BENCHMARKS.md,
+# the `ynn` blocks: ``python -m experiments.bench [--preset paper] --sections ynn``). Evaluation
+# (``make_predict``) keeps XLA's defaults: its cost is a small share of a sweep.
 CPU_TRAINING_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
 
 

@@ -225,3 +225,19 @@ def test_steps_compile_without_ynnpack_fusions_on_cpu_and_compute_the_same(setup
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
     assert adapt.step_compiler_options({"xla_cpu_scheduler_type": "X"}) == {
         **adapt.CPU_TRAINING_COMPILER_OPTIONS, "xla_cpu_scheduler_type": "X"}
+
+
+def test_rematerialised_network_gives_the_same_update(setup):
+    """remat_network trades memory for recomputation; the update must not change."""
+    model, variables, batch = setup
+    method = get_method("ours")
+    key = jax.random.PRNGKey(4)
+    out = {}
+    for remat in (False, True):
+        cfg = CONFIG.replace(remat_network=remat)
+        state0 = adapt.init_state(method, variables, cfg)
+        out[remat], logs = adapt.make_adapt_step(method, model, cfg)(state0, batch, key)
+        assert np.isfinite(float(logs["loss"]))
+    for a, b in zip(jax.tree_util.tree_leaves(out[False].params), jax.tree_util.tree_leaves(out[True].params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    assert _changed(variables["params"], out[True].params)  # the step did update

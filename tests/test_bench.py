@@ -381,3 +381,12 @@ def test_ynn_section_compiles_one_lowering_both_ways():
         assert row["xla_default_s"] > 0 and row["project_s"] > 0
     text = bench.render_ynn([result], bench._bench_presets()["smoke"])
     assert "| fwdbwd | 2 |" in text and "xla_cpu_experimental_ynn_fusion_type" in text
+
+
+def test_remat_section_measures_the_same_gradient_under_each_policy():
+    result = bench.task_remat({"preset": "smoke", "repeats": 1})
+    assert set(result["time_s"]) == {"none", "dots_saveable", "nothing_saveable"}
+    assert result["rel_diff"] < 1e-5, result  # rematerialising recomputes, it does not change the gradient
+    assert all(v is None or v >= 0 for v in result["temp_mb"].values())
+    text = bench.render_remat([result], bench._bench_presets()["smoke"])
+    assert "| dots_saveable |" in text
