@@ -274,9 +274,19 @@ def _timed(fn: Callable, *args) -> float:
 def _compile(jitted, *args, options: Optional[Mapping[str, Any]] = None) -> Tuple[Any, float]:
     """(compiled executable, lower + compile seconds); ``options``: XLA compiler options."""
     start = time.perf_counter()
-    lowered = jitted.lower(*args)
-    compiled = lowered.compile(compiler_options=dict(options)) if options else lowered.compile()
+    compiled = _compile_lowered(jitted.lower(*args), options)
     return compiled, time.perf_counter() - start
+
+
+def _compile_lowered(lowered, options: Optional[Mapping[str, Any]]):
+    return lowered.compile(compiler_options=dict(options)) if options else lowered.compile()
+
+
+def _step_options(spec: Optional[Mapping[str, Any]]) -> Dict[str, Any]:
+    """The XLA options a bench step is compiled with: the project's defaults when ``spec`` is None."""
+    from pcal_jax import adapt
+
+    return adapt.step_compiler_options() if spec is None else dict(spec)
 
 
 def peak_rss_mb() -> float:
@@ -569,8 +579,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
               for br in branches}
     rss_setup = peak_rss_mb()
 
-    spec = task.get("compiler_options", preset.step_compiler_options)
-    options = adapt.step_compiler_options() if spec is None else dict(spec)
+    options = _step_options(task.get("compiler_options", preset.step_compiler_options))
     step = adapt.make_adapt_step(method, model, config, compiler_options=options)
     first_state = states[branches[0]]
     compiled, compile_s = _compile(step, first_state, batch, key)
@@ -1240,8 +1249,7 @@ def task_ynn(task: Mapping[str, Any]) -> Dict[str, Any]:
         images = jnp.asarray(np.repeat(images_all, nb, axis=0))
         for kind in ("fwd", "fwdbwd"):
             lowered = nets[kind].lower(variables["params"], images)
-            compiled = {"xla_default": lowered.compile(),
-                        "project": lowered.compile(compiler_options=options) if options else lowered.compile()}
+            compiled = {"xla_default": lowered.compile(), "project": _compile_lowered(lowered, options)}
             counts = {name: c.as_text().count("__ynn_fusion") for name, c in compiled.items()}
             row = _interleaved_ab(compiled, (variables["params"], images), repeats)
             rows.append({"batch": nb, "kind": kind, "ynn_fusions": counts, **row})
@@ -1259,7 +1267,6 @@ def task_remat(task: Mapping[str, Any]) -> Dict[str, Any]:
     import jax
     import jax.numpy as jnp
 
-    from pcal_jax import adapt
     from pcal_jax import model as model_lib
 
     preset = _bench_presets()[task["preset"]]
@@ -1269,8 +1276,7 @@ def task_remat(task: Mapping[str, Any]) -> Dict[str, Any]:
     stats = variables["batch_stats"]
     repeats = int(task.get("repeats", preset.repeats))
     nb = int(task.get("batch", preset.adapt.batch_size))
-    spec = preset.step_compiler_options
-    options = adapt.step_compiler_options() if spec is None else dict(spec)
+    options = _step_options(preset.step_compiler_options)
     rng = np.random.default_rng(0)
     images = jnp.asarray(rng.uniform(size=(2, nb, height, width, 3)).astype(np.float32))
 
