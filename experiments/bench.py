@@ -499,9 +499,11 @@ def categorize(stack: Sequence[Tuple[str, str]]) -> str:
     funcs = [fn for _, fn in stack]
     if any(f.endswith("model.py") or "/flax/" in f or (f.startswith("op_name:") and "UNet" in f) for f in files):
         return "network (fwd + bwd)"
+    if any("pcal_jax/native/" in f for f in files):  # the native grid search's custom call
+        return "kNN search"
     if any(f.endswith("pointcloud.py") for f in files):
         if "_select_neighbours" in " ".join(funcs):
-            return "kNN selection (scores + top-k)"
+            return "kNN search"
         if "subsample" in funcs:
             return "point subsampling"
         return "normals, Chamfer, gathers"
@@ -721,7 +723,7 @@ def task_knn(task: Mapping[str, Any]) -> Dict[str, Any]:
     import jax
     import jax.numpy as jnp
 
-    from pcal_jax import losses, pointcloud, sphere, warp
+    from pcal_jax import losses, native, pointcloud, sphere, warp
     from pcal_jax.model import MODEL_PRESETS
 
     preset = _bench_presets()[task["preset"]]
@@ -759,9 +761,13 @@ def task_knn(task: Mapping[str, Any]) -> Dict[str, Any]:
             if m * height * width <= 2 ** 27:  # brute force against H·W points: memory and time grow as M·N
                 row["dense_brute_s"], _ = measure(jax.vmap(
                     lambda q, r, v: pointcloud.knn(q, r, k, ref_valid=v, chunk=chunk)), queries, dense, dense_ok)
-            row["dense_grid_s"], _ = measure(jax.vmap(
-                lambda q, r, v: pointcloud.knn(q, r, k, ref_valid=v, chunk=chunk, ref_grid=(height, width))),
-                queries, dense, dense_ok)
+            def grid_search(q, r, v):
+                return pointcloud.knn(q, r, k, ref_valid=v, chunk=chunk, ref_grid=(height, width))
+
+            with native.disabled():  # traced here, inside the block: the XLA-ops search
+                row["dense_grid_xla_s"], _ = measure(jax.vmap(grid_search), queries, dense, dense_ok)
+            if native.enabled():
+                row["dense_grid_s"], _ = measure(jax.vmap(grid_search), queries, dense, dense_ok)
 
             def loss(d, vd):
                 c, nrm = jax.vmap(lambda key, a, bb, v, r, t: losses.chamfer_normal_loss(
@@ -1563,19 +1569,25 @@ def render_knn(results, preset) -> str:
     for r in ok:
         c = r["clouds"]
         per = lambda row, key: _fmt_s(row[key] / c) if key in row else "—"  # noqa: E731
-        rows = [[row["M"], per(row, "knn_s"), per(row, "dense_brute_s"), per(row, "dense_grid_s"),
-                 f"{row['dense_brute_s'] / row['dense_grid_s']:.1f}×" if "dense_brute_s" in row else "—",
+        def ratio(row, fast):
+            return f"{row['dense_brute_s'] / row[fast]:.1f}×" if "dense_brute_s" in row and fast in row else "—"
+
+        rows = [[row["M"], per(row, "knn_s"), per(row, "dense_brute_s"), per(row, "dense_grid_xla_s"),
+                 ratio(row, "dense_grid_xla_s"), per(row, "dense_grid_s"), ratio(row, "dense_grid_s"),
                  per(row, "chamfer_normal_fwdbwd_s")] for row in r["rows"]]
         h, w = r["resolution"]
         text += (f"Times per cloud ({c} clouds per call, vmapped as in a step), k = {r['k']}, query chunk "
                  f"{r['chunk']}. `M × M`: brute-force top-{r['k']} of M random queries among M random points. "
                  f"`M × {h}·{w}`: M queries among every pixel of a rendered {h}×{w} panorama's forward-splatted "
-                 f"view (the losses' dense references), brute force vs the tile-pruned grid search (same "
-                 f"neighbours; `pointcloud._select_neighbours_grid`: each query opens the 4 tiles of smallest "
-                 f"bound, the few whose search is not then provably done finish in compact batches). `Chamfer + normal`: `losses.chamfer_normal_loss` with M queries, value and "
-                 f"gradient w.r.t. both depth maps (two dense searches, PCA normals).\n\n" + _table(
-                     ["M", "kNN M × M", f"kNN M × {h * w} brute", f"kNN M × {h * w} grid", "grid speed-up",
-                      "Chamfer + normal fwd+bwd"], rows))
+                 f"view (the losses' dense references): brute force, and the tile-pruned grid search (same "
+                 f"neighbours; each query opens the tiles of smallest bound until none left can hold a nearer "
+                 f"point) written in XLA ops (`pointcloud._select_neighbours_grid_xla`: 4 tiles at once, the few "
+                 f"queries not then provably done finish in compact batches) and as the native custom call "
+                 f"(`pcal_jax.native`, what `pointcloud.knn` runs on CPU when it is built; — where it is not). "
+                 f"Speed-ups against brute force. `Chamfer + normal`: `losses.chamfer_normal_loss` with M "
+                 f"queries, value and gradient w.r.t. both depth maps (two dense searches, PCA normals).\n\n" + _table(
+                     ["M", "kNN M × M", f"kNN M × {h * w} brute", f"grid, XLA ops", "speed-up",
+                      "grid, native", "speed-up", "Chamfer + normal fwd+bwd"], rows))
     return text + _errors(results)
 
 

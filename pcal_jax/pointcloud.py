@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pcal_jax import native
+
 Array = jax.Array
 
 __all__ = ["subsample", "knn", "chamfer", "estimate_normals", "smallest_eigenvector"]
@@ -162,6 +164,9 @@ def _select_neighbours(query: Array, ref: Array, ref_valid: Array, k: int, chunk
 _FIRST_TILES = 4
 _TILES_PER_ROUND = 4
 _STRAGGLER_SHARE = 0.125
+# A search ends when the next bound is not below the k-th distance times this: keeps float
+# rounding of a bound from ending a search early.
+_GRID_MARGIN = 1.0 + 1e-5
 
 
 def _tile_edge(height: int, width: int) -> int:
@@ -175,12 +180,18 @@ def _tile_edge(height: int, width: int) -> int:
     return edge
 
 
-def _grid_tiles(height: int, width: int) -> np.ndarray:
-    """Flat row-major indices (G, P) of the tiles of an H × W grid (``_tile_edge`` squared, or
-    the largest power-of-two divisor of H resp. W below it)."""
+def _tile_shape(height: int, width: int) -> Tuple[int, int]:
+    """Tile (rows, columns) for an H × W grid: ``_tile_edge`` squared, or the largest
+    power-of-two divisor of H resp. W below it."""
     edge = _tile_edge(height, width)
     th = next(t for t in (edge, 16, 8, 4, 2, 1) if t <= edge and height % t == 0)
     tw = next(t for t in (edge, 16, 8, 4, 2, 1) if t <= edge and width % t == 0)
+    return th, tw
+
+
+def _grid_tiles(height: int, width: int) -> np.ndarray:
+    """Flat row-major indices (G, P) of the tiles (``_tile_shape``) of an H × W grid."""
+    th, tw = _tile_shape(height, width)
     rows = np.arange(height).reshape(height // th, th)
     cols = np.arange(width).reshape(width // tw, tw)
     flat = rows[:, None, :, None] * width + cols[None, :, None, :]  # (H/th, W/tw, th, tw)
@@ -210,10 +221,28 @@ def _select_neighbours_grid(query: Array, ref: Array, ref_valid: Array, k: int, 
     point). ≈ 2.5× faster than the previous ordered-rounds search at 64×128, ≈ 4× at 256×512
     (``python -m experiments.bench --sections knn``).
 
+    On CPU the same search runs as a native custom call when it is built
+    (``pcal_jax.native``: one query at a time, ≈ 7× faster than these XLA ops, the same
+    neighbours); this function is then the version for other platforms.
+
     Returns ``(idx (Q, k), found (Q, k) bool)``; ``found`` is False for empty slots.
     """
     query = jax.lax.stop_gradient(query)
     ref = jax.lax.stop_gradient(ref)
+    if native.enabled():
+        def on_cpu(query, ref, ref_valid):
+            return native.grid_knn(query, ref, ref_valid, k, grid, _tile_shape(*grid), _GRID_MARGIN)
+
+        def elsewhere(query, ref, ref_valid):
+            return _select_neighbours_grid_xla(query, ref, ref_valid, k, grid, chunk)
+
+        return jax.lax.platform_dependent(query, ref, ref_valid, cpu=on_cpu, default=elsewhere)
+    return _select_neighbours_grid_xla(query, ref, ref_valid, k, grid, chunk)
+
+
+def _select_neighbours_grid_xla(query: Array, ref: Array, ref_valid: Array, k: int, grid: Tuple[int, int],
+                                chunk: int) -> Tuple[Array, Array]:
+    """``_select_neighbours_grid`` in XLA ops (any platform)."""
     tiles = jnp.asarray(_grid_tiles(*grid))  # (G, P)
     num_tiles, per_tile = tiles.shape
     ref_t = ref[tiles]  # (G, P, 3): tile-major copy, so a tile gathers as one contiguous slice
@@ -223,7 +252,7 @@ def _select_neighbours_grid(query: Array, ref: Array, ref_valid: Array, k: int, 
     hi = jnp.max(jnp.where(ok_t[..., None], ref_t, -jnp.inf), axis=1).T
     first = min(_FIRST_TILES, num_tiles)
     per_round = min(_TILES_PER_ROUND, num_tiles)
-    margin = 1.0 + 1e-5  # keeps float rounding of a bound from ending a search early
+    margin = _GRID_MARGIN
 
     def bounds(q: Array) -> Array:  # (C, 3) -> (C, G) squared distances to the boxes
         gap = [jnp.maximum(jnp.maximum(lo[i][None] - q[:, i, None], q[:, i, None] - hi[i][None]), 0.0)

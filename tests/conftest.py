@@ -14,6 +14,8 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true")
+# The native kernels (pcal_jax.native) build into the repo's cache, not ~/.cache.
+os.environ.setdefault("PCAL_NATIVE_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "native"))
 
 import jax  # noqa: E402  (after the environment above)
 

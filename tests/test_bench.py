@@ -17,6 +17,8 @@ What is checked against an independent truth:
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import gzip
 import json
 import os
@@ -29,7 +31,7 @@ import numpy as np
 import pytest
 
 from experiments import bench
-from pcal_jax import pointcloud
+from pcal_jax import native, pointcloud
 from pcal_jax.model import init_variables, make_model
 
 # ------------------------------------------------------------------- BENCHMARKS.md blocks
@@ -261,7 +263,13 @@ def test_hlo_sources_attribute_instructions_to_their_functions():
     cats = {name: bench.categorize(stack) for name, stack in sources.items()}
     topk = [n for n in sources if any(fn.startswith("_select_neighbours") for _, fn in sources[n])]
     assert topk, "no instruction was traced back to pointcloud._select_neighbours"
-    assert all(cats[n] == "kNN selection (scores + top-k)" for n in topk)
+    assert all(cats[n] == "kNN search" for n in topk)
+    # The native grid search (a custom call) is attributed to the kNN as well.
+    grid = jax.jit(lambda q, r: pointcloud.knn(q, r, 3, ref_grid=(8, 16))).lower(x, jnp.ones((128, 3)))
+    grid_sources = bench.hlo_sources(grid.compile().as_text())
+    calls = [n for n, stack in grid_sources.items() if any("pcal_jax/native/" in f for f, _ in stack)]
+    assert bool(calls) == native.enabled()
+    assert all(bench.categorize(grid_sources[n]) == "kNN search" for n in calls)
     assert bench.categorize([("/x/pcal_jax/model.py", "UNet.__call__")]) == "network (fwd + bwd)"
     assert bench.categorize([("/x/optax/_src/transform.py", "update")]) == "optimizer update"
     assert bench.categorize([("op_name:", "")]) == "unattributed (no source info)"
@@ -344,7 +352,19 @@ def test_knn_ranking_ignores_garbage_in_invalid_references():
 
 # 2×4 and 3×5 tiles of 8×8 pixels; 8×20 tiles of 16×16 (the edge grows with the grid, _tile_edge).
 @pytest.mark.parametrize("height,width", [(16, 32), (24, 40), (128, 320)])
-def test_grid_knn_equals_numpy_brute_force(height, width):
+@pytest.mark.parametrize("search", ["native", "xla"])  # pcal_jax.native's custom call / XLA ops
+def test_grid_knn_equals_numpy_brute_force(height, width, search):
+    if search == "native" and not native.available():
+        pytest.skip("native kernels not built here")
+    with contextlib.nullcontext() if search == "native" else native.disabled():
+        _check_grid_knn(height, width)
+        # A new function object each time: jit would reuse the traces of pointcloud.knn itself.
+        calls = jax.jit(functools.partial(pointcloud.knn), static_argnums=2, static_argnames="ref_grid").lower(
+            jnp.zeros((4, 3)), jnp.zeros((height * width, 3)), 3, ref_grid=(height, width)).as_text()
+        assert ("pcal_grid_knn" in calls) == (search == "native")
+
+
+def _check_grid_knn(height, width):
     # A room-like panorama cloud (a sphere of varying radius), some invalid pixels, queries
     # near the surface, far outside (every tile must be opened) and exactly on points.
     rng = np.random.default_rng(4)
@@ -358,7 +378,7 @@ def test_grid_knn_equals_numpy_brute_force(height, width):
     valid[: width * 2] = False  # whole invalid rows: empty tiles
     query = np.concatenate([cloud[rng.choice(len(cloud), 40)] + rng.normal(scale=0.05, size=(40, 3)),
                             rng.normal(scale=10.0, size=(8, 3)), cloud[valid][:4]]).astype(np.float32)
-    knn = jax.jit(pointcloud.knn, static_argnums=2, static_argnames=("chunk", "ref_grid"))
+    knn = jax.jit(functools.partial(pointcloud.knn), static_argnums=2, static_argnames=("chunk", "ref_grid"))
     for k in (1, 15):
         sq, idx = knn(jnp.asarray(query), jnp.asarray(cloud), k, ref_valid=jnp.asarray(valid), chunk=16,
                       ref_grid=(height, width))
