@@ -16,8 +16,10 @@ def enable_compilation_cache(min_compile_time_s: float = 1.0) -> Path:
 
     ``$PCAL_JAX_CACHE`` if set, else ``<repo>/.cache/jax`` (beside the data cache, whose own
     variable is ``$PCAL_CACHE``). Repeat runs then skip the XLA compiles that cost most of a
-    short sweep on a 2-core CPU.
+    short sweep on a 2-core CPU. The native kernels (``pcal_jax.native``) are cached beside
+    them, in ``<repo>/.cache/native``, unless ``$PCAL_NATIVE_CACHE`` says otherwise.
     """
+    os.environ.setdefault("PCAL_NATIVE_CACHE", str(REPO_ROOT / ".cache" / "native"))
     import jax
 
     cache = Path(os.environ.get("PCAL_JAX_CACHE", REPO_ROOT / ".cache" / "jax"))

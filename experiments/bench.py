@@ -144,7 +144,7 @@ def _bench_presets() -> Dict[str, BenchPreset]:
                              knn_points=(64, 128), knn_clouds=2, subsample_points=(64, 128),
                              scaling_batches=(1, 2), scaling_views=(1, 2), devices=(1, 2),
                              network_batches=(2,), torch_batches=(2,), timeout_s=600),
-        "default": BenchPreset("default", "default", default_adapt, repeats=3, methods=ALL_METHODS,
+        "default": BenchPreset("default", "default", default_adapt, repeats=5, methods=ALL_METHODS,
                                knn_points=(1024, 2048, 4096, 8192, 16384), knn_clouds=10,
                                subsample_points=(256, 1024, 4096),
                                scaling_batches=(1, 2, 4), scaling_views=(2, 5, 10), devices=(1, 2),
@@ -1981,6 +1981,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--xla-flags", default="", help="extra XLA_FLAGS for every measurement, e.g. "
                         "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED")
     args = parser.parse_args(argv)
+    # The children build the native kernels into the repo's cache (as the sweep does), once.
+    os.environ.setdefault("PCAL_NATIVE_CACHE", str(REPO / ".cache" / "native"))
 
     presets = _bench_presets()
     if args.preset not in presets:

@@ -84,13 +84,59 @@ inline float Gap(float lo, float hi, float q) {
   return 0.5f * ((below + std::fabs(below)) + (above + std::fabs(above)));
 }
 
-// Tiles kept in order of bound while the bounds are computed: most searches end within them.
-constexpr int kShortlist = 8;
-
-// Scratch of one thread: the tiles' bounds and one tile's candidate distances.
+// Scratch of one thread: the tiles' bounds, one tile's candidate distances, and index lists.
 struct Scratch {
   std::vector<float> bound, dist;
+  std::vector<int32_t> pass, tiles;
 };
+
+// A query's k nearest so far, ascending; a candidate enters only when strictly nearer than the
+// k-th, so of equal distances the first seen stays.
+struct Best {
+  float d[kMaxK];
+  int32_t i[kMaxK];
+  int count = 0;
+
+  void Insert(float dist, int32_t id, int k) {
+    int s = count < k ? count++ : k - 1;  // the slot freed at the end
+    while (s > 0 && dist < d[s - 1]) {
+      d[s] = d[s - 1];
+      i[s] = i[s - 1];
+      --s;
+    }
+    d[s] = dist;
+    i[s] = id;
+  }
+};
+
+// Offers the points of tile t to `best`, in the tile's (row-major) order.
+void OpenTile(const TiledCloud& cloud, int t, const float* q, int k, Scratch* scratch, Best* best) {
+  const float qx = q[0], qy = q[1], qz = q[2];
+  const int32_t first = cloud.start[t], size = cloud.start[t + 1] - first;
+  const float* __restrict xs = cloud.x.data() + first;
+  const float* __restrict ys = cloud.y.data() + first;
+  const float* __restrict zs = cloud.z.data() + first;
+  float* __restrict dist = scratch->dist.data();
+  int32_t* __restrict pass = scratch->pass.data();
+  for (int32_t p = 0; p < size; ++p) {  // vectorised
+    const float dx = qx - xs[p], dy = qy - ys[p], dz = qz - zs[p];
+    dist[p] = dx * dx + dy * dy + dz * dz;
+  }
+  int32_t p = 0;
+  for (; p < size && best->count < k; ++p) best->Insert(dist[p], cloud.id[first + p], k);
+  // The rest: the points nearer than the current k-th, gathered without branches (a compare per
+  // point mispredicts often); each is checked again as the k-th shrinks.
+  const float worst = best->d[k - 1];
+  int32_t passed = 0;
+  for (; p < size; ++p) {
+    pass[passed] = p;
+    passed += dist[p] < worst;
+  }
+  for (int32_t j = 0; j < passed; ++j) {
+    const float d = dist[pass[j]];
+    if (d < best->d[k - 1]) best->Insert(d, cloud.id[first + pass[j]], k);
+  }
+}
 
 // The k nearest valid points of `cloud` to q; writes k indices and found flags.
 void SearchOne(const TiledCloud& cloud, const float* q, int k, float margin, Scratch* scratch, int32_t* idx,
@@ -98,7 +144,6 @@ void SearchOne(const TiledCloud& cloud, const float* q, int k, float margin, Scr
   const float qx = q[0], qy = q[1], qz = q[2];
   const int g = cloud.num_tiles;
   float* __restrict bound = scratch->bound.data();
-  float* __restrict dist = scratch->dist.data();
   {
     const float* __restrict lx = cloud.lo_x.data();
     const float* __restrict ly = cloud.lo_y.data();
@@ -112,64 +157,41 @@ void SearchOne(const TiledCloud& cloud, const float* q, int k, float margin, Scr
       bound[t] = gx * gx + gy * gy + gz * gz;
     }
   }
-  // The kShortlist smallest bounds in order (ties: lower tile first), by insertion.
-  float short_b[kShortlist];
-  int short_t[kShortlist];
-  int listed = 0;
-  for (int t = 0; t < g; ++t) {
-    const float b = bound[t];
-    if (!(b < kInf) || (listed == kShortlist && !(b < short_b[kShortlist - 1]))) continue;
-    int s = listed < kShortlist ? listed++ : kShortlist - 1;
-    while (s > 0 && b < short_b[s - 1]) {
-      short_b[s] = short_b[s - 1];
-      short_t[s] = short_t[s - 1];
-      --s;
+  Best best;
+  // Tiles are opened in order of (bound, index). The first is the nearest box; after it, only
+  // the tiles whose bound is below the k-th distance found can hold a nearer point.
+  float nearest = kInf;
+  for (int t = 0; t < g; ++t) nearest = std::min(nearest, bound[t]);  // vectorised
+  if (nearest < kInf) {
+    int t0 = 0;
+    while (!(bound[t0] == nearest)) ++t0;
+    OpenTile(cloud, t0, q, k, scratch, &best);
+    bound[t0] = kInf;
+    const float limit = best.count == k ? best.d[k - 1] * margin : kInf;
+    int32_t* __restrict order = scratch->tiles.data();
+    int listed = 0;
+    for (int t = 0; t < g; ++t) {  // branch-free gather of the candidate tiles
+      order[listed] = t;
+      listed += bound[t] < limit;
     }
-    short_b[s] = b;
-    short_t[s] = t;
-  }
-  float best_d[kMaxK];
-  int32_t best_i[kMaxK];
-  int count = 0;
-  const float* __restrict xs = cloud.x.data();
-  const float* __restrict ys = cloud.y.data();
-  const float* __restrict zs = cloud.z.data();
-  for (int step = 0;; ++step) {
-    // The next tile: from the shortlist, then (rarely) by scanning what is left.
-    int t = -1;
-    float b = kInf;
-    if (step < listed) {
-      t = short_t[step];
-      b = short_b[step];
-    } else if (listed == kShortlist) {
-      for (int j = 0; j < g; ++j) {
-        if (bound[j] < b) { b = bound[j]; t = j; }
-      }
-    }
-    if (t < 0) break;  // every tile opened (or empty)
-    if (count == k && !(b < best_d[k - 1] * margin)) break;  // no point left can be nearer
-    bound[t] = kInf;
-    const int32_t first = cloud.start[t], size = cloud.start[t + 1] - first;
-    for (int32_t p = 0; p < size; ++p) {  // vectorised
-      const float dx = qx - xs[first + p], dy = qy - ys[first + p], dz = qz - zs[first + p];
-      dist[p] = dx * dx + dy * dy + dz * dz;
-    }
-    for (int32_t p = 0; p < size; ++p) {
-      const float d = dist[p];
-      if (count == k && !(d < best_d[k - 1])) continue;
-      int s = count < k ? count++ : k - 1;  // the slot freed at the end
-      while (s > 0 && d < best_d[s - 1]) {
-        best_d[s] = best_d[s - 1];
-        best_i[s] = best_i[s - 1];
+    for (int a = 1; a < listed; ++a) {  // insertion sort by (bound, index): a few tiles
+      const int32_t t = order[a];
+      int s = a;
+      while (s > 0 && bound[t] < bound[order[s - 1]]) {
+        order[s] = order[s - 1];
         --s;
       }
-      best_d[s] = d;
-      best_i[s] = cloud.id[first + p];
+      order[s] = t;
+    }
+    for (int a = 0; a < listed; ++a) {
+      const int32_t t = order[a];
+      if (best.count == k && !(bound[t] < best.d[k - 1] * margin)) break;  // nor any later one
+      OpenTile(cloud, t, q, k, scratch, &best);
     }
   }
   for (int j = 0; j < k; ++j) {
-    idx[j] = j < count ? best_i[j] : 0;
-    found[j] = j < count;
+    idx[j] = j < best.count ? best.i[j] : 0;
+    found[j] = j < best.count;
   }
 }
 
@@ -225,7 +247,8 @@ ffi::Error GridKnnImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> query, ffi::B
   auto shared = std::make_shared<Shared>();
   const int gtiles = clouds.empty() ? 0 : clouds[0].num_tiles;
   auto work = [=, &clouds](Shared* s) {
-    Scratch scratch{std::vector<float>(gtiles), std::vector<float>(tile_h * tile_w)};
+    Scratch scratch{std::vector<float>(gtiles), std::vector<float>(tile_h * tile_w),
+                    std::vector<int32_t>(tile_h * tile_w), std::vector<int32_t>(gtiles)};
     for (;;) {
       const int64_t blk = s->next.fetch_add(1);
       if (blk >= num_blocks) return;
