@@ -229,7 +229,7 @@ def _select_neighbours_grid(query: Array, ref: Array, ref_valid: Array, k: int, 
     """
     query = jax.lax.stop_gradient(query)
     ref = jax.lax.stop_gradient(ref)
-    if native.enabled():
+    if k <= native.MAX_K and native.enabled():
         def on_cpu(query, ref, ref_valid):
             return native.grid_knn(query, ref, ref_valid, k, grid, _tile_shape(*grid), _GRID_MARGIN)
 

@@ -109,6 +109,15 @@ def test_the_search_compiles_once_for_new_values(views):
     assert not np.array_equal(np.asarray(a[0]), np.asarray(b[0]))
 
 
+def test_more_neighbours_than_the_kernel_keeps_use_the_xla_search():
+    r = jnp.asarray(np.random.default_rng(1).normal(size=(8 * 16, 3)), jnp.float32)
+    fn = jax.jit(lambda q, r: pointcloud.knn(q, r, native.MAX_K + 1, ref_grid=(8, 16)))
+    assert "pcal_grid_knn" not in fn.lower(r[:4], r).as_text()
+    sq, _ = fn(r[:4], r)
+    full = ((np.asarray(r[:4], np.float64)[:, None] - np.asarray(r, np.float64)[None]) ** 2).sum(-1)
+    np.testing.assert_allclose(np.asarray(sq), np.sort(full, axis=1)[:, :native.MAX_K + 1], rtol=1e-5, atol=1e-7)
+
+
 def test_only_cpu_programs_call_the_kernel():
     q, r, v = jnp.zeros((20, 3)), jnp.ones((16 * 32, 3)), jnp.ones((16 * 32,), bool)
     fn = jax.jit(lambda q, r, v: pointcloud.knn(q, r, 5, ref_valid=v, ref_grid=(16, 32)))

@@ -33,9 +33,11 @@ import warnings
 from pathlib import Path
 from typing import Iterator, Optional, Tuple
 
-__all__ = ["available", "enabled", "disabled", "grid_knn", "build"]
+__all__ = ["available", "enabled", "disabled", "grid_knn", "build", "MAX_K"]
 
 _SOURCE = Path(__file__).with_name("grid_knn.cc")
+# Largest k the kernel keeps per query (kMaxK in grid_knn.cc); larger k use the XLA search.
+MAX_K = 64
 _TARGET = "pcal_grid_knn"
 # -ffp-contract=off: no fused multiply-adds, so distances round as XLA's do (same ties).
 _FLAGS = ("-O3", "-fno-trapping-math", "-std=c++17", "-shared", "-fPIC", "-ffp-contract=off")
