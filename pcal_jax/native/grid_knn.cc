@@ -3,14 +3,14 @@
 // The same search as pcal_jax/pointcloud.py's _select_neighbours_grid, one query at a time:
 // the H x W grid is cut into tile_h x tile_w tiles with a bounding box of their valid points
 // each; a query opens its tiles in order of the squared distance to their box (a lower bound
-// for every point inside) and keeps its k nearest points so far; it stops when the next
-// bound is not below the k-th distance (times `margin`, so float rounding of a bound cannot
-// end a search early). The result is the brute-force one, ties aside: a candidate replaces
+// for every point inside) and keeps its k nearest points so far: first the nearest box, then
+// only the tiles whose bound is below the k-th distance found (times `margin`, so float
+// rounding of a bound cannot end a search early), until the next bound is not below it. The result is the brute-force one, ties aside: a candidate replaces
 // the current k-th only when strictly nearer, so of equal distances the first seen stays.
 //
 // Why a custom call: XLA:CPU's TopK is a single-threaded partial sort whose cost is mostly
-// per row (BENCHMARKS.md, "the kNN, tried and not kept"); here a query's k best live in
-// registers and most candidates are rejected by one compare.
+// per row (BENCHMARKS.md, "the kNN, tried and not kept"); here a query's k best are a small
+// array on the stack and most candidates are rejected by one compare.
 //
 // Buffers (leading batch dims ... are equal on every operand; vmap_method="broadcast_all"):
 //   query (..., Q, 3) f32, ref (..., N, 3) f32 with N = height * width (row major),
