@@ -19,7 +19,7 @@ def enable_compilation_cache(min_compile_time_s: float = 1.0) -> Path:
     short sweep on a 2-core CPU. The native kernels (``pcal_jax.native``) are cached beside
     them, in ``<repo>/.cache/native``, unless ``$PCAL_NATIVE_CACHE`` says otherwise.
     """
-    os.environ.setdefault("PCAL_NATIVE_CACHE", str(REPO_ROOT / ".cache" / "native"))
+    use_repo_native_cache()
     import jax
 
     cache = Path(os.environ.get("PCAL_JAX_CACHE", REPO_ROOT / ".cache" / "jax"))
@@ -27,3 +27,9 @@ def enable_compilation_cache(min_compile_time_s: float = 1.0) -> Path:
     jax.config.update("jax_compilation_cache_dir", str(cache))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     return cache
+
+
+def use_repo_native_cache() -> None:
+    """Build the native kernels (``pcal_jax.native``) into ``<repo>/.cache/native``, beside the
+    other caches, unless ``$PCAL_NATIVE_CACHE`` names a folder (child processes inherit it)."""
+    os.environ.setdefault("PCAL_NATIVE_CACHE", str(REPO_ROOT / ".cache" / "native"))

@@ -73,7 +73,8 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+from experiments import REPO_ROOT as REPO, use_repo_native_cache
+
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 _BLOCK_RE = re.compile(r"<!-- bench:block (\S+) -->\n(.*?)<!-- bench:endblock -->\n?", re.S)
 _RESULT_TAG = "BENCH_RESULT "
@@ -1981,8 +1982,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--xla-flags", default="", help="extra XLA_FLAGS for every measurement, e.g. "
                         "--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED")
     args = parser.parse_args(argv)
-    # The children build the native kernels into the repo's cache (as the sweep does), once.
-    os.environ.setdefault("PCAL_NATIVE_CACHE", str(REPO / ".cache" / "native"))
+    use_repo_native_cache()  # the children build the native kernels once, as the sweep does
 
     presets = _bench_presets()
     if args.preset not in presets:

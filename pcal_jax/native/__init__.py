@@ -57,8 +57,8 @@ def _cache_dir() -> Path:
 
 def _compiler() -> Optional[str]:
     for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
-        if name and shutil.which(name):
-            return shutil.which(name)
+        if name and (path := shutil.which(name)):
+            return path
     return None
 
 

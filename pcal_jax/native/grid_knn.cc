@@ -126,7 +126,7 @@ void OpenTile(const TiledCloud& cloud, int t, const float* q, int k, Scratch* sc
   for (; p < size && best->count < k; ++p) best->Insert(dist[p], cloud.id[first + p], k);
   // The rest: the points nearer than the current k-th, gathered without branches (a compare per
   // point mispredicts often); each is checked again as the k-th shrinks.
-  const float worst = best->d[k - 1];
+  const float worst = best->count == k ? best->d[k - 1] : kInf;  // the tile may end before k
   int32_t passed = 0;
   for (; p < size; ++p) {
     pass[passed] = p;
@@ -245,7 +245,7 @@ ffi::Error GridKnnImpl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> query, ffi::B
     std::atomic<int64_t> done{0};
   };
   auto shared = std::make_shared<Shared>();
-  const int gtiles = clouds.empty() ? 0 : clouds[0].num_tiles;
+  const int gtiles = static_cast<int>((height / tile_h) * (width / tile_w));
   auto work = [=, &clouds](Shared* s) {
     Scratch scratch{std::vector<float>(gtiles), std::vector<float>(tile_h * tile_w),
                     std::vector<int32_t>(tile_h * tile_w), std::vector<int32_t>(gtiles)};
