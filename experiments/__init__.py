@@ -20,7 +20,7 @@ def enable_compilation_cache(min_compile_time_s: float = 1.0) -> Path:
     them, in ``<repo>/.cache/native``, unless ``$PCAL_NATIVE_CACHE`` says otherwise.
     """
     use_repo_native_cache()
-    import jax
+    import jax  # lazy: every script imports this package first; bench sets XLA_FLAGS and sweep --dry-run stays jax-free
 
     cache = Path(os.environ.get("PCAL_JAX_CACHE", REPO_ROOT / ".cache" / "jax"))
     cache.mkdir(parents=True, exist_ok=True)

@@ -1,16 +1,21 @@
-"""Sweep presets, big_vision style: plain Python returning a config object.
+"""Sweep presets, big_vision style: plain Python returning one nested, frozen config.
 
 ``get_config("smoke" | "default" | "paper")``. Every number of an experiment lives here or in
-the ``AdaptConfig`` / ``DataConfig`` / ``ModelConfig`` it names; the sweep hashes the whole
-config into each result row.
+the ``AdaptConfig`` / ``DataConfig`` / ``ModelConfig`` it names, or in a method's own
+registry entry (``method_params`` overrides those); the sweep hashes the whole config into
+each result row. ``paper`` is the official code's setting; each departure of ``default`` is
+one field below with its reason (numbers: docs/decisions.md).
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Tuple
+from typing import Any, Tuple
 
-from pcal_jax.adapt import AdaptConfig
+from pcal_jax.config import AdaptConfig
+from pcal_jax.losses import ChamferNormalOptions
+from pcal_jax.stretch import SceneSizeRule
+from pcal_jax.views import ViewConfig
 
 __all__ = ["SweepConfig", "get_config", "PRESETS", "ONLINE_SHIFTS", "OFFLINE_PROTOCOLS"]
 
@@ -46,6 +51,9 @@ class SweepConfig:
     # N_aug per protocol where it should differ from the protocol's own (paper: 20 / 10 offline);
     # the smoke preset uses one N_aug everywhere so every method compiles once.
     protocol_num_views: Tuple[Tuple[str, int], ...] = ()
+    # Method hyper-parameter overrides as ("method.field", value) pairs, e.g.
+    # (("mask.drop_fraction", 0.2),); the registry's values otherwise.
+    method_params: Tuple[Tuple[str, Any], ...] = ()
 
     def replace(self, **changes) -> "SweepConfig":
         return dataclasses.replace(self, **changes)
@@ -62,11 +70,14 @@ def get_config(preset: str = "default") -> SweepConfig:
 
 
 def _smoke() -> SweepConfig:
-    # Everything tiny: a minute end to end, exercised by the tests.
+    # Everything tiny: a minute end to end, exercised by the tests; the default preset's departures.
     return SweepConfig(
         preset="smoke", data="smoke", model="smoke", pretrain_preset="smoke",
-        adapt=AdaptConfig(num_views=2, num_points=128, knn_chunk=128, batch_size=2, learning_rate=1e-4,
-                          scale_invariant_geometry=True),
+        adapt=AdaptConfig(
+            learning_rate=1e-4, batch_size=2,
+            views=ViewConfig(num_views=2, fill_holes=True),
+            geometry=ChamferNormalOptions(num_points=128, chunk=128, scale_invariant=True),
+        ),
         methods=("no_adaptation", "bn_stats", "flip", "gt_training", "ours"),
         shifts=("dataset_shift", "gamma", "small_scene"),
         protocol_num_views=(("offline_5pct", 2), ("offline_10pct", 2)),
@@ -74,41 +85,51 @@ def _smoke() -> SweepConfig:
 
 
 def _default() -> SweepConfig:
-    # The paper's protocol on the embedded benchmark at 64x128. Two knobs differ from the
-    # official config, both chosen on held-out validation scenes (`--validation`, another data
-    # seed), never on reported cells; see BENCHMARKS.md:
-    # - learning rate 1e-4 (official 1e-5): a scene here has 6 panoramas, and a handful of
-    #   Adam steps at 1e-5 moves the network by ~nothing;
-    # - batch_size=1 image per step. A step still holds 1 + N_aug = 11 samples; the official
-    #   "batch 4" counts samples of the augmented data set (11 N / 4 steps per scene of N
-    #   images), ours counts images, so B = 4 would give only N / 4 steps (2 per scene, one
-    #   half padding). B = 1 costs the same compute and takes N steps per scene.
-    # - scale_invariant_geometry=True (a departure from the paper, losses.chamfer_normal_loss):
-    #   the metric Chamfer/normal losses reward shrinking every depth (noise scales with the
-    #   scene), which doubled the in-domain MAE in 6 steps (0.116 -> 0.186); normalised by the
-    #   clouds' mean squared range the same 6 steps give 0.121, and on the validation scenes
-    #   ours went from better than no_adaptation on 3 of 6 compared shifts to 9 of 10.
-    # - max_translation=0.75 m per axis for the synthetic views (official and DESIGN.md §3:
-    #   0.5 m; the paper preset keeps it). With the scale-invariant losses the views' metric
-    #   translation is the only scale anchor, and a longer one pulls depths outward harder: on
-    #   the validation scenes ours' mean MAE over the online shifts is 0.489 / 0.474 / 0.458 /
-    #   0.458 at 0.25 / 0.5 / 0.75 / 1.0 m, better on 9 of 10 shifts at 0.75 and worse on the
-    #   one the source network over-estimates (small_scene 0.283 -> 0.310). It applies to every
-    #   method that makes views (ours, tent, photometric). BENCHMARKS.md, "Session 5".
+    # The paper's protocol on the embedded benchmark at 64x128. Five fields depart from the
+    # official config, each chosen on held-out validation scenes (`--validation`, another data
+    # seed), never on reported cells (docs/decisions.md has the numbers and commands).
     return SweepConfig(
         preset="default", data="default", model="default", pretrain_preset="default",
-        adapt=AdaptConfig(num_views=10, num_points=1024, knn_chunk=512, batch_size=1, learning_rate=1e-4,
-                          scale_invariant_geometry=True, max_translation=0.75),
+        adapt=AdaptConfig(
+            # 1e-4 (official 1e-5): a scene here has 6 panoramas, and a handful of Adam steps
+            # at 1e-5 moves the network by almost nothing.
+            learning_rate=1e-4,
+            # One image per step (official: 4 samples of the augmented set). A step still holds
+            # 1 + N_aug samples; B = 4 images would give N / 4 steps per scene of N images.
+            batch_size=1,
+            views=ViewConfig(
+                num_views=10,
+                # 0.75 m per axis (official 0.5): with scale-invariant losses the views' metric
+                # translation is the only scale anchor, and a longer one anchors harder.
+                max_translation=0.75,
+                # Holes of the splat filled in the view image (official: left black).
+                fill_holes=True,
+            ),
+            geometry=ChamferNormalOptions(
+                num_points=1024, chunk=512,
+                # Chamfer/normal divided by the clouds' mean squared range (official: metres,
+                # which reward shrinking every depth).
+                scale_invariant=True,
+            ),
+        ),
     )
 
 
 def _paper() -> SweepConfig:
-    # The official settings at 256x512 with the full-width network (hours per table on CPU);
-    # the network's activations are rematerialised (remat_network: same values, less memory).
+    # The official code's settings at 256x512 with the full-width network (hours per table on
+    # CPU): Eq. 1 on mean log depth (0.1 / 0.9), holes of the splat left black, metric losses.
+    # Kept departures, for cost: M = 4096 query points per image instead of every pixel, and
+    # the network's activations rematerialised (remat_network: same values, less memory).
     return SweepConfig(
         preset="paper", data="paper", model="paper", pretrain_preset="paper",
-        adapt=AdaptConfig(num_views=10, num_points=4096, knn_chunk=1024, batch_size=4, learning_rate=1e-5,
-                          remat_network=True),
+        adapt=AdaptConfig(
+            learning_rate=1e-5, weight_decay=1e-4, batch_size=4, epochs=1,
+            views=ViewConfig(num_views=10, max_translation=0.5, splat_max_depth=20.0, fill_holes=False),
+            geometry=ChamferNormalOptions(num_points=4096, num_neighbors=15, max_sq_dist=0.5, chunk=1024,
+                                          scale_invariant=False),
+            scene_size=SceneSizeRule(low=0.1, high=0.9, sigma=0.8, log_depth=True),
+            remat_network=True,
+        ),
     )
 
 

@@ -1,7 +1,7 @@
 """``python -m experiments.diagnose``: follow one scene's MAE and depth scale step by step.
 
 The sweep reports where a method ends; this shows how it gets there, which is what finds a
-biased loss (BENCHMARKS.md: the metric Chamfer/normal losses shrink every depth, the
+biased loss (docs/decisions.md: the metric Chamfer/normal losses shrink every depth, the
 scale-invariant ones inflate small rooms). For each ``--variant`` (``AdaptConfig`` overrides
 on top of the preset's) it takes the first ``--images`` panoramas of scene ``--scene``,
 runs ``--steps`` adaptation steps of ``--method`` on that one batch, and prints after each
@@ -9,7 +9,7 @@ step the MAE and the mean predicted depth on those images' valid ground-truth pi
 the ground truth's mean::
 
     python -m experiments.diagnose --split source_val \\
-        --variant "" --variant "scale_invariant_geometry=False"
+        --variant "" --variant "geometry.scale_invariant=False"
     python -m experiments.diagnose --shift small_scene --validation --steps 10
 
 ``--scale-gap`` instead prints, for the source network on every shift, how much of its error
@@ -25,9 +25,20 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
+from pathlib import Path
 from typing import Dict, List, Optional, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from experiments import sweep
+from experiments.configs import ONLINE_SHIFTS, get_config
+from pcal_jax import adapt, metrics, views
+from pcal_jax.config import AdaptConfig
+from pcal_jax.methods import METHODS, get_method
+from pcal_jax.protocols import method_batch
 
 __all__ = ["main", "trace_variant", "scale_gap", "view_bias"]
 
@@ -44,17 +55,12 @@ def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, de
     Returns:
       ``{"mae": [steps + 1], "mean_depth": [steps + 1], "loss": [steps], ...logs}``.
     """
-    import jax
-
-    from pcal_jax import adapt, metrics
-    from pcal_jax.methods import get_method
-
-    method = get_method(method_name)
+    method = runner.method(method_name)
     config = adapt_config.replace(batch_size=len(images))
-    state = adapt.init_state(method, runner.variables, config)
-    step = adapt.make_adapt_step(method, runner.model, config)
+    adapter = adapt.make_adapter(method, runner.model, config)
+    state, step = adapter.init(runner.variables), adapter.step
     source = runner.splits.get("source_train")  # the UDA baselines' source pairs, fixed for the trace
-    batch = adapt.method_batch(images, np.ones(len(images), np.float32), method.requires, depths=depths,
+    batch = method_batch(images, np.ones(len(images), np.float32), method.requires, depths=depths,
                                source_images=None if source is None else source.images,
                                source_depths=None if source is None else source.depths,
                                rng=np.random.default_rng(seed))
@@ -82,10 +88,7 @@ def scale_gap(runner, split) -> Dict[str, float]:
     by the median over valid pixels of gt / prediction; ``median_ratio`` is the median of
     those factors over the images (> 1: the network under-estimates depth).
     """
-    from pcal_jax import adapt, metrics
-    from pcal_jax.methods import get_method
-
-    source = adapt.init_state(get_method("no_adaptation"), runner.variables, adapt.AdaptConfig())
+    source = _source_state(runner)
     preds, ratios = [], []
     for start in range(0, len(split.images), 16):  # runner.predict: compiled once per batch shape
         preds.append(np.asarray(runner.predict(source, split.images[start:start + 16])))
@@ -105,32 +108,32 @@ def view_bias(runner, split, adapt_config, *, num_images: int = 24, seed: int = 
     """How far the source network predicts its synthetic views from the geometry they show.
 
     For the first ``num_images`` panoramas of ``split``: the source prediction D̂, the
-    preset's ``config.num_views`` synthetic views of each (``adapt.make_views``, holes filled
+    preset's ``views.num_views`` synthetic views of each (``views.make_views``, holes filled
     as configured), and the network's prediction on every view; per view the median ratio of
-    that prediction to the splatted D̂ (``losses.view_scale_ratio``). Returns
+    that prediction to the splatted D̂ over pixels where both are known. Returns
     ``{"median_ratio", "q25", "q75"}`` over the pose views (> 1: views are predicted farther
     than the geometry they were rendered from, so consistency pulls D̂ outward).
     """
-    import jax
-    import jax.numpy as jnp
-
-    from pcal_jax import adapt, losses
-    from pcal_jax.methods import get_method
-
-    source = adapt.init_state(get_method("no_adaptation"), runner.variables, adapt.AdaptConfig())
+    source = _source_state(runner)
     images = jnp.asarray(split.images[:num_images])
     depth = runner.predict(source, images)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(images))
-    views = jax.jit(jax.vmap(adapt.make_views, in_axes=(0, 0, 0, None)), static_argnums=3)(keys, images, depth,
-                                                                                          adapt_config)
-    flat = views.images.reshape((-1,) + images.shape[1:])
+    make = jax.jit(jax.vmap(lambda k, im, d: views.make_views(k, im, d, adapt_config.views, adapt_config.scene_size)))
+    image_views = make(keys, images, depth)
+    flat = image_views.images.reshape((-1,) + images.shape[1:])
     view_depth = np.concatenate([np.asarray(runner.predict(source, flat[i:i + 16])) for i in range(0, len(flat), 16)])
-    ratio = np.asarray(jax.jit(jax.vmap(losses.view_scale_ratio))(
-        jnp.asarray(view_depth), views.splat_depth.reshape(view_depth.shape), views.valid.reshape(view_depth.shape)))
-    pose = ~np.asarray(views.is_stretch).reshape(-1)
+    splat = np.asarray(image_views.splat_depth).reshape(view_depth.shape)
+    known = np.asarray(image_views.valid).reshape(view_depth.shape) & (splat > 0) & (view_depth > 0)
+    ratio = np.array([np.median(v[k] / s[k]) if k.any() else 1.0 for v, s, k in zip(view_depth, splat, known)])
+    pose = ~np.asarray(image_views.is_stretch).reshape(-1)
     ratio = ratio[pose] if pose.any() else np.ones(1)
     return {"median_ratio": float(np.median(ratio)), "q25": float(np.quantile(ratio, 0.25)),
             "q75": float(np.quantile(ratio, 0.75))}
+
+
+def _source_state(runner):
+    """The source network's state (no adaptation), for predictions."""
+    return adapt.make_adapter(get_method("no_adaptation"), runner.model, AdaptConfig()).init(runner.variables)
 
 
 def _scene_batch(split, scene: int, num_images: int):
@@ -158,8 +161,8 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     parser.add_argument("--steps", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--variant", action="append",
-                        help='AdaptConfig overrides "FIELD=VALUE;FIELD=VALUE" on top of the preset (repeatable; '
-                             '"" = the preset as it is, the default)')
+                        help='overrides "NAME=VALUE;NAME=VALUE" on top of the preset, as --set of the sweep '
+                             '(repeatable; "" = the preset as it is, the default)')
     parser.add_argument("--scale-gap", action="store_true",
                         help="print the source network's MAE with and without a per-image scale oracle, per shift")
     parser.add_argument("--view-bias", action="store_true",
@@ -170,13 +173,6 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
 
 
 def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, List[float]]]:
-    import tempfile
-    from pathlib import Path
-
-    from experiments import sweep
-    from experiments.configs import get_config
-    from pcal_jax.methods import METHODS
-
     args = parse_args(argv)
     if args.method not in METHODS:
         raise SystemExit(f"error: unknown method {args.method!r}; valid: {', '.join(METHODS)}")
@@ -184,12 +180,10 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, List[float
         raise SystemExit("error: --steps and --images must be >= 1")
     config = get_config(args.preset)
     variants = args.variant if args.variant else [""]
-    adapt_configs = [sweep._apply_overrides(config.adapt, _parse_variant(v)) for v in variants]
+    adapt_configs = [sweep.apply_overrides(config, _parse_variant(v)).adapt for v in variants]
     runner = sweep.Runner(config, Path(tempfile.gettempdir()), progress=not args.no_progress,
                           validation=args.validation)
     if args.scale_gap:
-        from experiments.configs import ONLINE_SHIFTS
-
         where = [("source_val", runner.splits["source_val"])] + [(s, runner.shifted(s, args.seed)) for s in ONLINE_SHIFTS]
         print("split / shift      MAE   MAE, scale oracle   median gt/pred")
         gaps = {}

@@ -12,7 +12,7 @@ and the sweep call. The run:
   with probability ``color_augment_prob``, a colour jitter (brightness, contrast,
   saturation, per-channel gain, each ±``color_jitter``) — the usual recipe of 360° depth
   networks (UniFuse/Pano3D-style ColorJitter). Without it the source network learns one
-  palette and every target style is an appearance shift first (BENCHMARKS.md);
+  palette and every target style is an appearance shift first (docs/decisions.md);
 * validates on ``source_val`` every ``eval_every`` steps, and writes, atomically, the model
   checkpoint (``pcal_jax.checkpoint``) and the full training state (resumable: a run that
   is killed continues from its last checkpoint and ends bit-identical to an uninterrupted
@@ -48,13 +48,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import serialization
+from tqdm.auto import tqdm
 
 from experiments import REPO_ROOT, enable_compilation_cache
 from pcal_jax import checkpoint as ckpt_lib
 from pcal_jax import io, sphere
 from pcal_jax.adapt import step_compiler_options
+from pcal_jax.data import DATA_PRESETS, DATA_VERSION, load_splits
+from pcal_jax.data.real import load_real_dataset
 from pcal_jax.metrics import aggregate, batch_depth_metrics, format_table
 from pcal_jax.model import MODEL_PRESETS, ModelConfig, UNet, init_variables, make_model
+from pcal_jax.shifts import SHIFTS, apply_shift
 
 __all__ = [
     "TrainConfig",
@@ -298,8 +302,6 @@ def no_adaptation_table(model_config: ModelConfig, variables, splits: Mapping[st
                         batch_size: int = 16) -> Dict[str, Dict[str, float]]:
     """Rows: ``source_val`` and every shift of ``SHIFTS`` (dataset_shift = target,
     large_scene = large, small_scene = small, the photometric and rotation shifts on target)."""
-    from pcal_jax.shifts import SHIFTS, apply_shift
-
     rows = {"source_val": evaluate(model_config, variables, splits["source_val"].images, splits["source_val"].depths,
                                    batch_size=batch_size)}
     for name in SHIFTS:
@@ -376,13 +378,9 @@ def train(config: TrainConfig, workdir: str | Path, *, splits: Mapping[str, Any]
       ``(variables, history)``: the final ``{"params", "batch_stats"}`` and the list of
       records ``{"kind": "train" | "eval", "step", ...}``.
     """
-    from tqdm.auto import tqdm
-
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     if splits is None:
-        from pcal_jax.data import DATA_PRESETS, load_splits
-
         splits = load_splits(DATA_PRESETS[config.data], splits=("source_train", "source_val"), progress=progress)
     for needed in ("source_train", "source_val"):
         if needed not in splits:
@@ -458,8 +456,6 @@ def train(config: TrainConfig, workdir: str | Path, *, splits: Mapping[str, Any]
 
 def checkpoint_metadata(config: TrainConfig) -> Dict[str, Any]:
     """The fields that say which run a source checkpoint came from (compared by the sweep)."""
-    from pcal_jax.data import DATA_PRESETS, DATA_VERSION
-
     data_config = DATA_PRESETS[config.data]
     return {
         "preset_model": config.model,
@@ -503,8 +499,6 @@ def ensure_source_checkpoint(preset: str = "default", *, out_dir: str | Path | N
 def run(config: TrainConfig, out_dir: str | Path, *, preset: str, progress: bool = True,
         ship: bool = False) -> Dict[str, Any]:
     """Train, build the no-adaptation table, write checkpoint + metadata + table; returns the metadata."""
-    from pcal_jax.data import DATA_PRESETS, load_splits
-
     out_dir = Path(out_dir)
     t_data = time.time()
     splits = load_splits(DATA_PRESETS[config.data], progress=progress)
@@ -579,17 +573,12 @@ def evaluate_checkpoint(weights: Path, out_dir: Path, *, preset: str, dataset: s
     For real data the rows are the shifts of ``SHIFTS`` applied to its target/large/small
     rooms (no source_val row: there is no in-domain split); written to ``out_dir/metrics.*``.
     """
-    from pcal_jax.data import DATA_PRESETS, load_splits
-    from pcal_jax.shifts import SHIFTS, apply_shift
-
     checkpoint = ckpt_lib.load_checkpoint(weights)
     data_config = DATA_PRESETS[PRETRAIN_PRESETS[preset].data]
     if dataset == "embedded":
         table = no_adaptation_table(checkpoint.config, checkpoint.variables, load_splits(data_config, progress=progress))
         reference = "source_val"
     else:
-        from pcal_jax.data.real import load_real_dataset
-
         splits = load_real_dataset(dataset, data_root, height=data_config.height, width=data_config.width,
                                    split=data_split, progress=progress)
         table = {}

@@ -17,8 +17,11 @@ from pathlib import Path
 from typing import Dict, Iterable, List, Mapping, Sequence
 
 import numpy as np
+from matplotlib.figure import Figure
 
+from experiments.configs import ONLINE_SHIFTS
 from pcal_jax import io
+from pcal_jax.methods import METHODS
 from pcal_jax.metrics import METRIC_NAMES
 
 PAPER_CSV = Path(__file__).resolve().parent / "paper" / "depth_tables.csv"
@@ -83,8 +86,6 @@ def _ordered(rows: Mapping[str, dict], order: Sequence[str]) -> Dict[str, dict]:
 
 def tables_markdown(records: Sequence[Mapping]) -> str:
     """The whole ``tables.md`` text."""
-    from pcal_jax.methods import METHODS
-
     order = list(METHODS)
     labels = {m: METHODS[m].label for m in METHODS}
     oracle = [m for m in METHODS if METHODS[m].oracle]
@@ -141,8 +142,6 @@ def _protocol_rank(p: str) -> int:
 
 
 def _shift_rank(s: str) -> int:
-    from experiments.configs import ONLINE_SHIFTS
-
     return ONLINE_SHIFTS.index(s) if s in ONLINE_SHIFTS else len(ONLINE_SHIFTS)
 
 
@@ -160,28 +159,21 @@ def summary(records: Sequence[Mapping]) -> str:
     return "\n".join(lines)
 
 
-def _save_figure(fig, path: Path) -> Path:
+def _save_figure(fig: Figure, path: Path) -> Path:
+    # Figures are made with matplotlib's object API (no pyplot): no backend to choose, nothing
+    # global to close, and importing this module leaves a notebook's backend alone.
     buffer = _io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
-    import matplotlib.pyplot as plt
-
-    plt.close(fig)
     return io.atomic_write_bytes(path, buffer.getvalue())
 
 
 def mae_figure(records: Sequence[Mapping], path: Path) -> Path:
     """Grouped bars: MAE per online shift (x) and method (colour)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pcal_jax.methods import METHODS
-
     ours = _mean_over_seeds(records)
     keys = sorted(ours, key=lambda k: (_protocol_rank(k[0]), _shift_rank(k[1])))
     methods = [m for m in METHODS if any(m in ours[k] for k in keys)]
-    fig, ax = plt.subplots(figsize=(max(6, 1.2 * len(keys)), 4))
+    fig = Figure(figsize=(max(6, 1.2 * len(keys)), 4))
+    ax = fig.subplots()
     width = 0.8 / max(1, len(methods))
     for i, m in enumerate(methods):
         x = [j + i * width for j, k in enumerate(keys) if m in ours[k]]
@@ -197,11 +189,6 @@ def mae_figure(records: Sequence[Mapping], path: Path) -> Path:
 
 def qualitative_figures(out: Path) -> List[Path]:
     """One panel per (protocol, shift): input, GT, no-adaptation, ours and their error maps."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     folder = out / "qualitative"
     if not folder.exists():
         return []
@@ -216,7 +203,8 @@ def qualitative_figures(out: Path) -> List[Path]:
             continue
         base, ours = methods["no_adaptation"], methods["ours"]
         vmax = float(max(base["gt"].max(), 1e-3))
-        fig, axes = plt.subplots(3, 2, figsize=(8, 6))
+        fig = Figure(figsize=(8, 6))
+        axes = fig.subplots(3, 2)
         shown = [
             (base["image"], "input"), (base["gt"], "ground truth"),
             (base["pred"], "no adaptation"), (ours["pred"], "ours"),

@@ -11,9 +11,15 @@ on one fixed scale, 0–10 m (the metrics' clamp), so scene sizes compare across
 from __future__ import annotations
 
 import argparse
+import io as _io
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure
+
+from pcal_jax import io
+from pcal_jax.data import load_splits
+from pcal_jax.shifts import SHIFTS, apply_shift
 
 
 def pick(split, columns: int) -> np.ndarray:
@@ -23,18 +29,13 @@ def pick(split, columns: int) -> np.ndarray:
     return np.asarray((first + rest)[:columns])
 
 
-def make_figure(splits, *, columns: int = 3, seed: int = 0, max_depth: float = 10.0):
-    """A matplotlib Figure of the benchmark grid (see module docstring)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pcal_jax.shifts import SHIFTS, apply_shift
-
+def make_figure(splits, *, columns: int = 3, seed: int = 0, max_depth: float = 10.0) -> Figure:
+    """A matplotlib Figure of the benchmark grid (see module docstring); made without pyplot, so
+    no backend is chosen or changed."""
     rows = [(name, split) for name, split in splits.items()]
     rows += [(f"{name} ({shift.split})", apply_shift(name, splits, seed=seed)) for name, shift in SHIFTS.items()]
-    fig, axes = plt.subplots(len(rows), 2 * columns, figsize=(4.0 * columns, 1.15 * len(rows)), squeeze=False)
+    fig = Figure(figsize=(4.0 * columns, 1.15 * len(rows)))
+    axes = fig.subplots(len(rows), 2 * columns, squeeze=False)
     for r, (label, split) in enumerate(rows):
         chosen = pick(split, columns)
         for c in range(columns):
@@ -65,15 +66,9 @@ def main(argv=None) -> Path:
     parser.add_argument("--columns", type=int, default=3, help="panoramas per row")
     parser.add_argument("--seed", type=int, default=0, help="seed of the random shifts")
     args = parser.parse_args(argv)
-
-    from pcal_jax import io
-    from pcal_jax.data import load_splits
-
     splits = load_splits(args.preset, cache_dir=args.cache_dir, progress=True)
     fig = make_figure(splits, columns=args.columns, seed=args.seed)
-    import io as stdlib_io
-
-    buffer = stdlib_io.BytesIO()
+    buffer = _io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     out = io.atomic_write_bytes(args.out, buffer.getvalue())
     for name, split in splits.items():

@@ -27,10 +27,23 @@ import time
 from pathlib import Path
 from typing import Dict, List, NamedTuple, Optional, Sequence
 
+import jax
 import numpy as np
+from tqdm import tqdm
 
-from experiments import REPO_ROOT, enable_compilation_cache
-from experiments.configs import OFFLINE_SHIFT, SweepConfig, get_config
+import pcal_jax
+from experiments import REPO_ROOT, enable_compilation_cache, report
+from experiments.configs import OFFLINE_SHIFT, PRESETS, SweepConfig, get_config
+from experiments.pretrain import ensure_source_checkpoint
+from pcal_jax import adapt, io, metrics
+from pcal_jax.checkpoint import load_checkpoint
+from pcal_jax.config import override
+from pcal_jax.data import DATA_PRESETS, load_splits
+from pcal_jax.data.real import CACHE_VERSION, load_real_dataset
+from pcal_jax.methods import METHODS, get_method
+from pcal_jax.model import make_model
+from pcal_jax.protocols import PROTOCOLS, run_protocol
+from pcal_jax.shifts import SHIFTS, apply_shift
 
 VALIDATION_SEED_OFFSET = 1000  # --validation draws target scenes from data seed + this
 
@@ -76,11 +89,7 @@ def plan_cells(config: SweepConfig) -> List[Cell]:
 
 
 def resolve_config(args: argparse.Namespace) -> SweepConfig:
-    """The preset with the command line's selections applied (names validated)."""
-    from pcal_jax.adapt import PROTOCOLS
-    from pcal_jax.methods import METHODS
-    from pcal_jax.shifts import SHIFTS
-
+    """The preset with the command line's selections and ``--set`` overrides applied (validated)."""
     config = get_config(args.preset)
     changes = {}
     for field, text, valid in (
@@ -96,7 +105,8 @@ def resolve_config(args: argparse.Namespace) -> SweepConfig:
             changes["seeds"] = tuple(int(s) for s in args.seeds.split(","))
         except ValueError:
             raise SystemExit(f"error: --seeds takes comma-separated integers, got {args.seeds!r}")
-    return config.replace(**changes)
+    config = config.replace(**changes)
+    return apply_overrides(config, getattr(args, "set", None) or ())
 
 
 # --------------------------------------------------------------------------------------
@@ -110,8 +120,6 @@ def read_cells(path: Path) -> Dict[str, dict]:
     Only the last line can be torn (lines are appended whole and fsync'd), so any other
     unparsable line means the file was edited: that is an error, not something to skip.
     """
-    from pcal_jax import io
-
     if not path.exists():
         return {}
     raw = path.read_bytes()
@@ -142,8 +150,6 @@ def code_version() -> str:
             return commit.stdout.strip() + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
         pass
-    import pcal_jax
-
     return f"pcal_jax-{pcal_jax.__version__}"
 
 
@@ -158,21 +164,12 @@ class Runner:
     def __init__(self, config: SweepConfig, out: Path, *, progress: bool = True, validation: bool = False,
                  dataset: str = "embedded", data_root: Optional[Path] = None, data_split: Optional[str] = None,
                  weights: Optional[Path] = None):
-        import jax
-
-        from experiments.pretrain import ensure_source_checkpoint
-        from pcal_jax import adapt, io
-        from pcal_jax.data import DATA_PRESETS, load_splits
-        from pcal_jax.model import make_model
-
         self.config, self.out, self.progress = config, out, progress
         self.data_config = DATA_PRESETS[config.data]
         if dataset == "embedded":
             self.splits = load_splits(self.data_config, progress=progress)
             data_provenance = {"dataset": "embedded", "data_config_hash": io.config_hash(self.data_config)}
         else:
-            from pcal_jax.data.real import CACHE_VERSION, load_real_dataset
-
             # Real target data at the preset's resolution; the UDA baselines' source pairs come
             # from the embedded source domain (no Matterport3D here), at the same size.
             self.splits = load_real_dataset(dataset, data_root, height=self.data_config.height,
@@ -190,8 +187,6 @@ class Runner:
             self.splits.update(load_splits(held_out, progress=progress, splits=("target", "large", "small")))
         self.model = make_model(config.model)
         if weights is not None:
-            from pcal_jax.checkpoint import load_checkpoint
-
             checkpoint = load_checkpoint(weights)  # e.g. Pano3D weights from `python -m pcal_jax.convert`
         else:
             checkpoint = ensure_source_checkpoint(config.pretrain_preset, progress=progress)
@@ -216,39 +211,35 @@ class Runner:
         }
 
     def shifted(self, shift: str, seed: int):
-        from pcal_jax.shifts import apply_shift
-
         if (shift, seed) not in self._shifted:
             self._shifted[(shift, seed)] = apply_shift(shift, self.splits, seed=seed)
         return self._shifted[(shift, seed)]
 
-    def step(self, method_name: str, protocol_name: str):
-        """The compiled step of a method under a protocol's N_aug (compiled once, reused)."""
-        from pcal_jax import adapt
-        from pcal_jax.methods import get_method
+    def method(self, name: str):
+        """The registry entry ``name`` with the config's ``method_params`` applied."""
+        prefix = name + "."
+        return get_method(name, {k[len(prefix):]: v for k, v in self.config.method_params if k.startswith(prefix)})
 
-        method = get_method(method_name)
-        adapt_config = adapt.PROTOCOLS[protocol_name].adapt_config(self.config.adapt)
+    def adapter(self, method_name: str, protocol_name: str):
+        """``(Adapter, AdaptConfig)`` of a method under a protocol's N_aug (compiled once, reused)."""
+        adapt_config = PROTOCOLS[protocol_name].adapt_config(self.config.adapt)
         overrides = dict(self.config.protocol_num_views)
         if protocol_name in overrides:
-            adapt_config = adapt_config.replace(num_views=overrides[protocol_name])
+            adapt_config = override(adapt_config, {"views.num_views": overrides[protocol_name]})
         key = (method_name, adapt_config)
         if key not in self._steps:
-            self._steps[key] = (adapt.make_adapt_step(method, self.model, adapt_config), adapt_config)
+            self._steps[key] = (adapt.make_adapter(self.method(method_name), self.model, adapt_config), adapt_config)
         return self._steps[key]
 
     def run_cell(self, cell: Cell) -> dict:
-        from pcal_jax import adapt, io, metrics
-        from pcal_jax.methods import get_method
-
         start = time.perf_counter()
-        method = get_method(cell.method)
+        method = self.method(cell.method)
         split = self.shifted(cell.shift, cell.seed)
-        step, adapt_config = self.step(cell.method, cell.protocol)
-        state0 = adapt.init_state(method, self.variables, adapt_config)
+        adapter, adapt_config = self.adapter(cell.method, cell.protocol)
         source = self.splits["source_train"]
-        result = adapt.run_protocol(
-            step, self.predict, state0, split.images, split.scene_ids, adapt.PROTOCOLS[cell.protocol], adapt_config,
+        result = run_protocol(
+            adapter.step, self.predict, adapter.init(self.variables), split.images, split.scene_ids,
+            PROTOCOLS[cell.protocol], adapt_config,
             requires=method.requires, depths=split.depths, source_images=source.images,
             source_depths=source.depths, seed=cell.seed,
         )
@@ -288,9 +279,6 @@ def estimate_seconds(cells: Sequence[Cell], config: SweepConfig) -> float:
     Scaled by pixels relative to 64×128 and by batch × (1 + N_aug) for view-based methods;
     compile time counted once per method and N_aug. Good to a factor of ~2.
     """
-    from pcal_jax.adapt import PROTOCOLS
-    from pcal_jax.data import DATA_PRESETS
-
     data = DATA_PRESETS[config.data]
     scale = data.height * data.width / (64 * 128)
     per_image_step = {"no_adaptation": 0.0, "bn_stats": 0.02, "gt_training": 0.03, "flip": 0.06, "mask": 0.06,
@@ -299,7 +287,7 @@ def estimate_seconds(cells: Sequence[Cell], config: SweepConfig) -> float:
     images = getattr(data, "approx_target_images", 30)
     for cell in cells:
         protocol = PROTOCOLS[cell.protocol]
-        n_views = dict(config.protocol_num_views).get(cell.protocol, protocol.num_views or config.adapt.num_views)
+        n_views = dict(config.protocol_num_views).get(cell.protocol, protocol.num_views or config.adapt.views.num_views)
         adapt_images = images if protocol.train_fraction is None else max(1, math.ceil(images * protocol.train_fraction))
         cost = per_image_step.get(cell.method, 0.04 * (1 + n_views))
         total += adapt_images * cost * scale + 0.5
@@ -309,7 +297,8 @@ def estimate_seconds(cells: Sequence[Cell], config: SweepConfig) -> float:
     return total
 
 
-def main(argv: Optional[Sequence[str]] = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The sweep's command line."""
     parser = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--preset", default="default", help="smoke | default | paper (default: default)")
@@ -331,16 +320,19 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     parser.add_argument("--weights", type=Path,
                         help="source network checkpoint (.msgpack, e.g. from python -m pcal_jax.convert) "
                              "instead of the shipped/pretrained one")
-    parser.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
-                        help="override an AdaptConfig field, e.g. --set learning_rate=3e-4 (repeatable)")
-    args = parser.parse_args(argv)
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="override a config field by its dotted name: an AdaptConfig field "
+                             "(--set learning_rate=3e-4, --set views.num_views=4, --set geometry.scale_invariant=false) "
+                             "or a method's hyper-parameter (--set mask.drop_fraction=0.2); repeatable")
+    return parser
 
-    from experiments.configs import PRESETS
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
 
     if args.preset not in PRESETS:
         raise SystemExit(f"error: unknown preset {args.preset!r}; valid presets: {', '.join(PRESETS)}")
     config = resolve_config(args)
-    config = config.replace(adapt=_apply_overrides(config.adapt, args.set))
     if args.dataset != "embedded" and args.data_root is None:
         raise SystemExit(f"error: --dataset {args.dataset} needs --data-root (the folder holding {args.dataset}/)")
     if args.dataset != "embedded" and args.validation:
@@ -359,13 +351,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return 0
 
     enable_compilation_cache()
-    from experiments import report
-    from pcal_jax import io
-
     cells_path = out / "cells.jsonl"
     if args.fresh and cells_path.exists():
         cells_path.unlink()
     done = read_cells(cells_path)
+    # The config is checked even when nothing is left to run: a changed --set must not
+    # silently re-report old cells.
+    config_hash = io.config_hash(config.to_dict())
+    changed = [cid for cid, rec in done.items() if cid in {c.id for c in cells} and rec.get("config_hash") != config_hash]
+    if changed:
+        raise SystemExit(f"error: {len(changed)} finished cells in {cells_path} were made with another config "
+                         f"(e.g. {changed[0]}); use another --out or --fresh")
     todo = [c for c in cells if c.id not in done]
     print(f"preset {config.preset}: {len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run -> {out}")
     if todo:
@@ -382,8 +378,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                 f"source network "
                 f"(e.g. {stale[0]}); use another --out or --fresh"
             )
-        from tqdm import tqdm
-
         bar = tqdm(todo, desc="cells", unit="cell", disable=args.no_progress, dynamic_ncols=True)
         for cell in bar:
             bar.set_postfix_str(cell.id)
@@ -399,21 +393,32 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     return 0
 
 
-def _apply_overrides(adapt_config, assignments: Sequence[str]):
-    """``AdaptConfig`` with ``FIELD=VALUE`` overrides (values parsed as Python literals)."""
-    import ast
-
-    fields = {f.name for f in dataclasses.fields(adapt_config)}
-    changes = {}
+def apply_overrides(config: SweepConfig, assignments: Sequence[str]) -> SweepConfig:
+    """``config`` with ``NAME=VALUE`` overrides: a method's hyper-parameter when NAME starts with a
+    method id (``mask.drop_fraction``), else an ``AdaptConfig`` field (``views.num_views``).
+    Values are parsed and validated against the field's type; errors name the field."""
+    adapt_changes, method_changes = {}, dict(config.method_params)
     for item in assignments:
         name, sep, text = item.partition("=")
-        if not sep or name not in fields:
-            raise SystemExit(f"error: --set takes FIELD=VALUE with FIELD one of: {', '.join(sorted(fields))}; got {item!r}")
-        try:
-            changes[name] = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            changes[name] = text
-    return adapt_config.replace(**changes) if changes else adapt_config
+        if not sep or not name:
+            raise SystemExit(f"error: --set takes NAME=VALUE, got {item!r}")
+        head = name.partition(".")[0]
+        if head in METHODS:
+            method_changes[name] = text
+        else:
+            adapt_changes[name] = text
+    try:
+        adapt_config = override(config.adapt, adapt_changes)
+        for name in method_changes:  # each validated against its method's own fields
+            method, _, field = name.partition(".")
+            get_method(method, {field: method_changes[name]})
+    except (KeyError, TypeError, ValueError) as error:
+        raise SystemExit(f"error: --set: {error.args[0] if error.args else error}")
+    parsed = {}
+    for name, value in method_changes.items():
+        method, _, field = name.partition(".")
+        parsed[name] = getattr(get_method(method, {field: value}).params, field.split(".")[-1])
+    return config.replace(adapt=adapt_config, method_params=tuple(sorted(parsed.items())))
 
 
 if __name__ == "__main__":

@@ -49,7 +49,10 @@ from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
+from flax import traverse_util
 
+from pcal_jax import io
+from pcal_jax.checkpoint import ArchitectureMismatchError, check_architecture, save_checkpoint
 from pcal_jax.model import MODEL_PRESETS, ModelConfig
 
 __all__ = [
@@ -223,10 +226,6 @@ def import_pano3d_state_dict(state_dict: Mapping[str, Any], *, config: Optional[
       pcal_jax.checkpoint.ArchitectureMismatchError: missing keys or wrong shapes against
         ``config`` (the message lists them).
     """
-    import flax
-
-    from pcal_jax.checkpoint import check_architecture
-
     arrays, prefix = to_numpy_state_dict(state_dict)
     inferred, preset = infer_config(arrays)
     if config is not None and not isinstance(config, ModelConfig):
@@ -256,7 +255,7 @@ def import_pano3d_state_dict(state_dict: Mapping[str, Any], *, config: Optional[
     if unexpected:
         raise ConversionError(f"state dict has {len(unexpected)} keys that are not part of a Pano3D UNet: "
                               + ", ".join(unexpected[:20]) + (" ..." if len(unexpected) > 20 else ""))
-    variables = flax.traverse_util.unflatten_dict(flat)
+    variables = traverse_util.unflatten_dict(flat)
     variables = {c: variables.get(c, {}) for c in ("params", "batch_stats")}
     check_architecture(variables, target, source="Pano3D state dict")
     report = {"preset": preset if config is None or config == inferred else None, "prefix": prefix,
@@ -321,6 +320,15 @@ def _unwrap(obj: Any, path: Path) -> Mapping[str, Any]:
     raise ConversionError(f"{path} holds a {type(obj).__name__}, not a state dict or an nn.Module")
 
 
+def _import_torch():
+    """PyTorch (the optional ``torch`` extra), or an ImportError that says how to install it."""
+    try:
+        import torch  # lazy: the optional [torch] extra; the rest of the module works without it
+    except ImportError as error:
+        raise ImportError("reading .pth files needs PyTorch: pip install 'pcal_jax[torch]' (or torch)") from error
+    return torch
+
+
 def load_torch_state_dict(path: str | os.PathLike, *, trust_pickle: bool = False) -> Mapping[str, Any]:
     """Read a PyTorch checkpoint's state dict (tensors on the CPU).
 
@@ -336,10 +344,7 @@ def load_torch_state_dict(path: str | os.PathLike, *, trust_pickle: bool = False
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no such checkpoint: {path}")
-    try:
-        import torch
-    except ImportError as error:
-        raise ImportError("reading .pth files needs PyTorch: pip install 'pcal_jax[torch]' (or torch)") from error
+    torch = _import_torch()
     if trust_pickle:
         obj = torch.load(path, map_location="cpu", weights_only=False, pickle_module=_PERMISSIVE_PICKLE)
     else:
@@ -370,21 +375,16 @@ def convert_file(source: str | os.PathLike, destination: str | os.PathLike, *, t
     Returns:
       The metadata written beside the checkpoint.
     """
-    from pcal_jax import io
-    from pcal_jax.checkpoint import save_checkpoint
-
     config = None
     if preset is not None:
         if preset not in MODEL_PRESETS:
             raise ValueError(f"unknown model preset {preset!r}; choose from {sorted(MODEL_PRESETS)}")
         config = MODEL_PRESETS[preset]
     state_dict = load_torch_state_dict(source, trust_pickle=trust_pickle)  # a clear ImportError without torch
-    import torch
-
     variables, config, report = import_pano3d_state_dict(state_dict, config=config)
     metadata = {
         "source": {"file": Path(source).name, "sha256": io.sha256_file(source), "format": "pano3d-unet-state-dict",
-                   "trust_pickle": bool(trust_pickle), "torch_version": torch.__version__},
+                   "trust_pickle": bool(trust_pickle), "torch_version": _import_torch().__version__},
         "conversion": {**report, "dropped": len(report["dropped"])},
         "preset": preset if preset is not None else report["preset"],
     }
@@ -401,8 +401,6 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                              "Pano3D release, a pickled nn.Module); only for files from a source you trust")
     parser.add_argument("--preset", choices=sorted(MODEL_PRESETS), help="require the weights to fit this model preset")
     args = parser.parse_args(argv)
-    from pcal_jax.checkpoint import ArchitectureMismatchError
-
     try:
         meta = convert_file(args.source, args.destination, trust_pickle=args.trust_pickle, preset=args.preset)
     except (FileNotFoundError, ImportError, ConversionError, ArchitectureMismatchError) as error:

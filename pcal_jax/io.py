@@ -7,6 +7,7 @@ new one, never a truncated one, and a corrupted file is detected instead of used
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 import json
@@ -117,8 +118,6 @@ def sha256_file(path: str | os.PathLike) -> str:
 
 def config_hash(config: Any, *, length: int = 12) -> str:
     """Short stable hash of a JSON-serialisable config (dataclasses are converted to dicts)."""
-    import dataclasses
-
     if dataclasses.is_dataclass(config) and not isinstance(config, type):
         config = dataclasses.asdict(config)
     text = json.dumps(config, sort_keys=True, default=_json_default)

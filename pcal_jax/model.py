@@ -153,8 +153,8 @@ def max_pool_3x3(x: Array) -> Array:
     ((1, 1), (1, 1)))`` — the gradient goes to the *first* maximum of each window in
     row-major order, as XLA's select-and-scatter and PyTorch's max-pool do — written as
     maxima of shifted slices instead of XLA's reduce-window/select-and-scatter pair. Exact, and
-    no slower in the whole network (``python -m experiments.bench --sections maxpool``:
-    1.02× at batch 4, 0.99× at batch 40 on the default preset; BENCHMARKS.md).
+    no slower in the whole network (``python -m experiments.bench --sections maxpool`` measures
+    it; docs/decisions.md).
     """
     return _pool_3x3(x)[1]
 

@@ -11,9 +11,16 @@ u = 0 and the poles.
 Depth maps are stretched with the exact range of the scaled point,
 ``r' = r · sqrt(k² cos² v_src + sin² v_src)``, not the unit-sphere approximation.
 ``k`` may be a traced scalar, so a vmapped batch can use a different k per sample.
+
+This module also holds the scene-size rule of Eq. 1 (``SceneSizeRule``, ``scene_size``) and
+the stretch factors it implies, used by the synthetic views and by the stretch loss alike.
 """
 
 from __future__ import annotations
+
+import dataclasses
+import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +29,17 @@ from pcal_jax import sphere
 
 Array = jax.Array
 
-__all__ = ["source_latitude", "stretch_image", "stretch_depth", "stretch_transform"]
+__all__ = [
+    "source_latitude",
+    "stretch_image",
+    "stretch_depth",
+    "stretch_transform",
+    "SceneSizeRule",
+    "SceneSize",
+    "scene_size",
+    "loss_factors",
+    "view_factor",
+]
 
 
 def source_latitude(v: Array, k) -> Array:
@@ -80,3 +97,78 @@ def stretch_transform(k) -> Array:
     """
     k = jnp.asarray(k, dtype=jnp.float32)
     return jnp.diag(jnp.stack([k, k, jnp.ones_like(k)]))
+
+
+# ------------------------------------------------------------------ scene size (Eq. 1)
+
+
+@dataclasses.dataclass(frozen=True)
+class SceneSizeRule:
+    """When a scene counts as small or large (Eq. 1), and how far a stretch moves it.
+
+    A scene is *small* when the mean predicted range over valid pixels is below ``low`` and
+    *large* when it is above ``high``; ``sigma`` (σ) is the stretch base. ``log_depth``
+    compares the mean of log range instead (the official code's form, with low 0.1 and
+    high 0.9 — about 1.1 m and 2.5 m; the paper's text states 1 m and 2.5 m on mean range).
+    """
+
+    low: float = 1.0
+    high: float = 2.5
+    sigma: float = 0.8
+    log_depth: bool = False
+
+    def __post_init__(self):
+        for name in ("low", "high", "sigma"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise TypeError(f"SceneSizeRule.{name} must be a number, got {value!r}")
+            if math.isnan(value):
+                raise ValueError(f"SceneSizeRule.{name} must not be NaN")
+        if not isinstance(self.log_depth, bool):
+            raise TypeError(f"SceneSizeRule.log_depth must be True or False, got {self.log_depth!r}")
+        if not self.low < self.high:
+            raise ValueError(f"SceneSizeRule needs low < high, got low={self.low}, high={self.high}")
+        if not 0 < self.sigma < 1:
+            raise ValueError(f"SceneSizeRule.sigma must lie in (0, 1), got {self.sigma}")
+
+
+class SceneSize(NamedTuple):
+    """``small``, ``large``: () booleans of one panorama (a leading axis when vmapped)."""
+
+    small: Array
+    large: Array
+
+
+def scene_size(depth: Array, rule: SceneSizeRule) -> SceneSize:
+    """Eq. 1's decision for one predicted range map (H, W); valid pixels (> 0) only.
+
+    Carries no gradient (the decision is discrete). Both the synthetic views and the stretch
+    loss take this one result, so an image is never judged twice.
+    """
+    if depth.ndim != 2:
+        raise ValueError(f"scene_size expects a range map (H, W), got shape {depth.shape}")
+    depth = jax.lax.stop_gradient(depth)
+    valid = depth > 0
+    # The log of a guarded argument: invalid pixels are 0 and would give -inf.
+    values = jnp.log(jnp.where(valid, depth, 1.0)) if rule.log_depth else depth
+    stat = jnp.where(valid, values, 0.0).sum() / jnp.maximum(valid.sum(), 1)
+    return SceneSize(stat < rule.low, stat > rule.high)
+
+
+def loss_factors(size: SceneSize, sigma: float) -> Array:
+    """The two stretch factors (2,) of Eq. 1's loss: {σ, σ²} for a large scene, else {1/σ, 1/σ²}.
+
+    (A mid-sized scene gets the small-scene pair; the loss switches itself off for it.)
+    """
+    return jnp.where(
+        size.large,
+        jnp.array([sigma, sigma**2], jnp.float32),
+        jnp.array([1.0 / sigma, 1.0 / sigma**2], jnp.float32),
+    )
+
+
+def view_factor(key: Array, size: SceneSize, sigma: float) -> Array:
+    """A random stretch factor () for a synthetic view: k = σ^(−e) for a small scene (enlarged),
+    σ^e for a large one (shrunk), e ~ U(1, 2) (the ranges of Eq. 1's loss); 1 otherwise."""
+    exponent = jax.random.uniform(key, (), minval=1.0, maxval=2.0)
+    return jnp.where(size.small, sigma ** (-exponent), jnp.where(size.large, sigma**exponent, 1.0))

@@ -114,8 +114,8 @@ def fill_holes(image: Array, valid: Array) -> Array:
     of the finest 2^l × 2^l block (an image pyramid, periodic in x by construction) that
     contains any. Forward splatting leaves holes — disocclusions, and speckle near the
     poles where a translated view magnifies the source — and a depth network that never
-    saw black holes in training predicts the whole view badly around them (measured in
-    BENCHMARKS.md); the loss still uses only the valid pixels.
+    saw black holes in training predicts the whole view badly around them (measured:
+    docs/decisions.md, "Filling the splat's holes"); the loss still uses only the valid pixels.
 
     Args:
       image: (H, W, C) image; H and W need not be powers of two (odd levels stop early).

@@ -6,11 +6,22 @@ import numpy as np
 import pytest
 
 import analytic
-from pcal_jax import adapt, metrics, model as model_lib, stretch, warp
+from pcal_jax import adapt, metrics, model as model_lib
+from pcal_jax.config import AdaptConfig, override
+from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.methods import METHODS, get_method
+from pcal_jax.protocols import PROTOCOLS, run_protocol
+from pcal_jax.views import ViewConfig
 
 H, W, B = 16, 32, 2
-CONFIG = adapt.AdaptConfig(num_views=2, num_points=64, knn_chunk=64, batch_size=B, learning_rate=1e-3)
+CONFIG = AdaptConfig(views=ViewConfig(num_views=2), geometry=ChamferNormalOptions(num_points=64, chunk=64),
+                     batch_size=B, learning_rate=1e-3)
+
+
+def build(method, model, variables, config, **options):
+    """(initial state, compiled step) of ``method`` from one ``make_adapter`` call."""
+    adapter = adapt.make_adapter(method, model, config, **options)
+    return adapter.init(variables), adapter.step
 
 
 def box_scene(num, seed=0):
@@ -56,8 +67,7 @@ def _changed(before, after):
 def test_step_runs_jitted_without_retrace_and_updates_only_what_it_may(setup, name):
     model, variables, batch = setup
     method = get_method(name)
-    state0 = adapt.init_state(method, variables, CONFIG)
-    step = adapt.make_adapt_step(method, model, CONFIG)
+    state0, step = build(method, model, variables, CONFIG)
     state1, logs = step(state0, batch, jax.random.PRNGKey(1))
     state2, logs2 = step(state1, batch, jax.random.PRNGKey(2))
     assert step._cache_size() == 1, "the second call retraced"
@@ -90,49 +100,13 @@ def test_step_runs_jitted_without_retrace_and_updates_only_what_it_may(setup, na
 def test_nan_images_skip_the_update_and_are_counted(setup):
     model, variables, batch = setup
     method = get_method("gt_training")
-    state0 = adapt.init_state(method, variables, CONFIG)
-    step = adapt.make_adapt_step(method, model, CONFIG)
+    state0, step = build(method, model, variables, CONFIG)
     bad = dict(batch, images=batch["images"].at[0, 3, 4, 1].set(jnp.nan))
     state1, logs = step(state0, bad, jax.random.PRNGKey(0))
     assert int(logs["skipped"]) == 1 and int(state1.skipped) == 1
     assert not _changed(state0.params, state1.params)
     for v in _leaves_with_paths(state1.params).values():
         assert np.all(np.isfinite(v))
-
-
-def test_augmentation_batch_matches_direct_calls():
-    images, depths = box_scene(1)
-    image, depth = jnp.asarray(images[0]), jnp.asarray(depths[0])
-    key = jax.random.PRNGKey(7)
-    cfg = CONFIG.replace(num_views=3)
-    views = jax.jit(adapt.make_views, static_argnums=3)(key, image, depth, cfg)
-    assert views.images.shape == (3, H, W, 3) and views.valid.shape == (3, H, W)
-    assert not bool(views.is_stretch.any())  # mean depth of this room lies in [1, 2.5]
-    for i, view_key in enumerate(jax.random.split(key, 3)):
-        pose_key, _ = jax.random.split(view_key)
-        R, t = warp.sample_relative_pose(pose_key, max_translation=cfg.max_translation)
-        expected, expected_depth, expected_valid = warp.synthesize_view(image, depth, R, t)
-        expected = warp.fill_holes(expected, expected_valid)  # cfg.fill_view_holes
-        np.testing.assert_allclose(views.images[i], expected, atol=1e-5)
-        np.testing.assert_array_equal(views.valid[i], expected_valid)
-        np.testing.assert_allclose(views.rotation[i], R, atol=1e-6)
-    # A small room (mean range < δ1) gets stretch views instead, with k in [1/σ, 1/σ²].
-    small = depth * 0.3
-    views = adapt.make_views(key, image, small, cfg)
-    assert bool(views.is_stretch.all())
-    assert float(views.k.min()) >= 1 / cfg.sigma - 1e-6 and float(views.k.max()) <= cfg.sigma**-2 + 1e-6
-    for i in range(3):
-        np.testing.assert_allclose(views.images[i], stretch.stretch_image(image, views.k[i]), atol=1e-5)
-        np.testing.assert_allclose(views.rotation[i], np.diag([views.k[i], views.k[i], 1.0]), atol=1e-6)
-
-
-def test_views_batched_shape_is_b_times_naug():
-    images, depths = box_scene(3)
-    cfg = CONFIG.replace(num_views=4)
-    views = jax.vmap(adapt.make_views, in_axes=(0, 0, 0, None))(
-        jax.random.split(jax.random.PRNGKey(0), 3), jnp.asarray(images), jnp.asarray(depths), cfg
-    )
-    assert views.images.shape == (3, 4, H, W, 3) and views.rotation.shape == (3, 4, 3, 3)
 
 
 def _mae(predict, state, images, depths):
@@ -145,11 +119,10 @@ def test_gt_training_lowers_the_mae_of_a_scene(setup):
     images, depths = box_scene(4, seed=3)
     method = get_method("gt_training")
     cfg = CONFIG.replace(learning_rate=3e-3, batch_size=4, epochs=40)
-    state0 = adapt.init_state(method, variables, cfg)
-    step = adapt.make_adapt_step(method, model, cfg)
+    state0, step = build(method, model, variables, cfg)
     predict = adapt.make_predict(model)
-    result = adapt.run_protocol(
-        step, predict, state0, images, np.zeros(4, np.int32), adapt.PROTOCOLS["online"], cfg,
+    result = run_protocol(
+        step, predict, state0, images, np.zeros(4, np.int32), PROTOCOLS["online"], cfg,
         requires=method.requires, depths=depths,
     )
     before, after = _mae(predict, state0, images, depths), _mae(predict, result.state, images, depths)
@@ -163,8 +136,7 @@ def test_ours_lowers_its_own_loss_on_a_rendered_scene(setup):
     # A source network that is wrong about this scene: fitted to its depth scaled by 1.4.
     gt = get_method("gt_training")
     fit_cfg = CONFIG.replace(learning_rate=3e-3)
-    fit_step = adapt.make_adapt_step(gt, model, fit_cfg)
-    state = adapt.init_state(gt, variables, fit_cfg)
+    state, fit_step = build(gt, model, variables, fit_cfg)
     batch = {"images": jnp.asarray(images), "weights": jnp.ones(B), "depths": jnp.asarray(depths * 1.4)}
     for i in range(30):
         state, _ = fit_step(state, batch, jax.random.PRNGKey(i))
@@ -172,8 +144,7 @@ def test_ours_lowers_its_own_loss_on_a_rendered_scene(setup):
 
     ours = get_method("ours")
     cfg = CONFIG.replace(learning_rate=1e-3)
-    step = adapt.make_adapt_step(ours, model, cfg)
-    s = adapt.init_state(ours, perturbed, cfg)
+    s, step = build(ours, model, perturbed, cfg)
     key = jax.random.PRNGKey(11)  # same key: the loss is compared on the same views and points
     batch = {"images": jnp.asarray(images), "weights": jnp.ones(B)}
     first = None
@@ -184,24 +155,16 @@ def test_ours_lowers_its_own_loss_on_a_rendered_scene(setup):
     assert float(last["loss"]) < first, (first, float(last["loss"]))
 
 
-def test_offline_split_and_padding():
-    rng = np.random.default_rng(0)
-    adapt_idx, eval_idx = adapt.split_scene(20, 0.05, rng)
-    assert len(adapt_idx) == 1 and len(eval_idx) == 19 and not set(adapt_idx) & set(eval_idx)
-    adapt_idx, eval_idx = adapt.split_scene(20, 0.10, rng)
-    assert len(adapt_idx) == 2
-    batches = list(adapt.padded_batches(np.arange(5), 4))
-    assert [list(b) for b, _ in batches] == [[0, 1, 2, 3], [4, 4, 4, 4]]
-    assert [list(w) for _, w in batches][1] == [1, 0, 0, 0]
-
-
 def test_missing_requirement_is_a_clear_error(setup):
     model, variables, batch = setup
     method = get_method("t2net")
-    step = adapt.make_adapt_step(method, model, CONFIG)
+    state0, step = build(method, model, variables, CONFIG)
     with pytest.raises(KeyError, match="source_images"):
-        step(adapt.init_state(method, variables, CONFIG), {"images": batch["images"], "weights": batch["weights"]},
-             jax.random.PRNGKey(0))
+        step(state0, {"images": batch["images"], "weights": batch["weights"]}, jax.random.PRNGKey(0))
+    with pytest.raises(KeyError, match="batch_stats"):
+        adapt.make_adapter(method, model, CONFIG).init({"params": variables["params"]})
+    with pytest.raises(TypeError, match="AdaptConfig"):
+        adapt.make_adapter(method, model, {"learning_rate": 1e-3})
 
 
 def test_steps_compile_without_ynnpack_fusions_on_cpu_and_compute_the_same(setup):
@@ -210,10 +173,9 @@ def test_steps_compile_without_ynnpack_fusions_on_cpu_and_compute_the_same(setup
         pytest.skip("the options are CPU-only")
     model, variables, batch = setup
     method = get_method("gt_training")
-    state0 = adapt.init_state(method, variables, CONFIG)
+    state0, ours = build(method, model, variables, CONFIG)
     key = jax.random.PRNGKey(3)
-    ours = adapt.make_adapt_step(method, model, CONFIG)
-    plain = adapt.make_adapt_step(method, model, CONFIG, compiler_options={})
+    _, plain = build(method, model, variables, CONFIG, compiler_options={})
     ours_text = ours.lower(state0, batch, key).compile().as_text()
     plain_text = plain.lower(state0, batch, key).compile().as_text()
     assert "__ynn_fusion" not in ours_text
@@ -235,9 +197,41 @@ def test_rematerialised_network_gives_the_same_update(setup):
     out = {}
     for remat in (False, True):
         cfg = CONFIG.replace(remat_network=remat)
-        state0 = adapt.init_state(method, variables, cfg)
-        out[remat], logs = adapt.make_adapt_step(method, model, cfg)(state0, batch, key)
+        state0, step = build(method, model, variables, cfg)
+        out[remat], logs = step(state0, batch, key)
         assert np.isfinite(float(logs["loss"]))
     for a, b in zip(jax.tree_util.tree_leaves(out[False].params), jax.tree_util.tree_leaves(out[True].params)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     assert _changed(variables["params"], out[True].params)  # the step did update
+
+
+def test_method_params_reach_the_objective(setup):
+    """A method's own hyper-parameters come from its entry: zero weights make ours' loss 0."""
+    model, variables, batch = setup
+    silent = get_method("ours", {"stretch_weight": 0.0, "chamfer_weight": 0.0, "normal_weight": 0.0})
+    state0, step = build(silent, model, variables, CONFIG)
+    _, logs = step(state0, batch, jax.random.PRNGKey(5))
+    assert float(logs["loss"]) == 0.0 and float(logs["chamfer"]) > 0.0
+    with pytest.raises(KeyError, match="no field"):
+        get_method("ours", {"chamfer_wieght": 1.0})
+    with pytest.raises(KeyError, match="no hyper-parameters"):
+        get_method("flip", {"anything": 1})
+
+
+def test_bn_stats_momentum_is_the_share_of_the_new_statistics(setup):
+    """bn_stats with momentum 1 replaces the running statistics by the batch's; 0 keeps them."""
+    model, variables, batch = setup
+    moved = {}
+    for share in (0.0, 1.0):
+        state0, step = build(get_method("bn_stats", {"momentum": share}), model, variables, CONFIG)
+        moved[share] = step(state0, batch, jax.random.PRNGKey(0))[0].batch_stats
+    assert not _changed(variables["batch_stats"], moved[0.0])
+    # Flax's own train-mode statistics with momentum 0 are exactly the batch statistics.
+    _, flax_new = model.apply(variables, batch["images"], train=True, mutable=["batch_stats"])
+    # Flax's train-mode update is m·old + (1 − m)·batch: the batch statistics are recovered from it.
+    m = model.config.bn_momentum
+    for new, flax_leaf, old in zip(jax.tree_util.tree_leaves(moved[1.0]),
+                                   jax.tree_util.tree_leaves(flax_new["batch_stats"]),
+                                   jax.tree_util.tree_leaves(variables["batch_stats"])):
+        expected = (np.asarray(flax_leaf) - m * np.asarray(old)) / (1 - m)
+        np.testing.assert_allclose(np.asarray(new), expected, rtol=1e-4, atol=1e-5)

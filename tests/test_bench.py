@@ -10,9 +10,10 @@ What is checked against an independent truth:
   and exclusive times of a hand-made nested trace are the hand-computed ones;
 * the speed paths behind the numbers (closed-form 3×3 eigen-solver of the PCA normals,
   augmented-matmul kNN ranking) equal NumPy float64 brute force;
-* the PyTorch reference UNet, loaded with the same weights, computes the Flax UNet's output
-  (skipped without torch), and the bench's shifted-maxima max-pool equals the model's;
-* BENCHMARKS.md updates replace only their own blocks.
+* the full-resolution Chamfer / normal reference equals a NumPy float64 evaluation of its
+  formulas, and the bench's reduce-window max-pool equals the model's (the PyTorch reference
+  UNet, ``experiments.bench.torch_unet``, is checked against the Flax one in test_convert.py);
+* BENCHMARKS.md updates replace only their own blocks; every section has one study.
 """
 
 from __future__ import annotations
@@ -30,29 +31,32 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import bench
-from pcal_jax import native, pointcloud
-from pcal_jax.model import init_variables, make_model
+from experiments.bench import cli, inputs, knn, lib, network, presets, profile, render, runner, step, timing
+from experiments.configs import ALL_METHODS
+from pcal_jax import model as model_lib
+from pcal_jax import knn as knn_lib
+from pcal_jax import native, pointcloud, sphere, warp
+from pcal_jax.model import init_variables, make_model, max_pool_3x3
 
 # ------------------------------------------------------------------- BENCHMARKS.md blocks
 
 
 def test_update_keeps_everything_but_its_own_blocks():
     text = "# Benchmarks\n\nHand-written intro.\n"
-    once = bench.update_benchmarks_text(text, {"default:step": "table A\n"}, order=bench.block_order())
+    once = render.update_benchmarks_text(text, {"default:step": "table A\n"}, order=render.block_order())
     assert once.startswith(text.rstrip("\n"))  # the hand-written part survives byte for byte
-    assert bench.BEGIN in once and bench.END in once and "table A" in once
-    twice = bench.update_benchmarks_text(once + "\n## Notes after the region\n", {"paper:step": "table P\n"},
-                                         order=bench.block_order())
+    assert render.BEGIN in once and render.END in once and "table A" in once
+    twice = render.update_benchmarks_text(once + "\n## Notes after the region\n", {"paper:step": "table P\n"},
+                                         order=render.block_order())
     assert "table A" in twice and "table P" in twice and twice.endswith("## Notes after the region\n")
     assert twice.index("default:step") < twice.index("paper:step")  # canonical order
-    replaced = bench.update_benchmarks_text(twice, {"default:step": "table B\n"}, order=bench.block_order())
+    replaced = render.update_benchmarks_text(twice, {"default:step": "table B\n"}, order=render.block_order())
     assert "table A" not in replaced and "table B" in replaced and "table P" in replaced
-    assert replaced.count(bench.BEGIN) == 1 and replaced.count("<!-- bench:block default:step -->") == 1
+    assert replaced.count(render.BEGIN) == 1 and replaced.count("<!-- bench:block default:step -->") == 1
     # Idempotent: the same update twice gives the same file.
-    assert bench.update_benchmarks_text(replaced, {"default:step": "table B\n"}, order=bench.block_order()) == replaced
+    assert render.update_benchmarks_text(replaced, {"default:step": "table B\n"}, order=render.block_order()) == replaced
     with pytest.raises(ValueError, match="whitespace"):
-        bench.update_benchmarks_text(text, {"bad key": "x"})
+        render.update_benchmarks_text(text, {"bad key": "x"})
 
 
 def test_render_step_computes_per_sample_and_overhead():
@@ -60,7 +64,7 @@ def test_render_step_computes_per_sample_and_overhead():
               "peak_rss_mb": 1500.0, "xla_memory": {"temp_mb": 100.0}, "required_work": {"none": ["fwdbwd@2", "fwdbwd@6"]},
               "required_s": {"none": 1.6}, "logs": {"none": {"stretch_views": 0.0}}, "network_s": {"fwdbwd@2": 0.4},
               "load_before": 1.0, "load_after": 2.0}
-    text = bench.render_step([result], bench._bench_presets()["smoke"])
+    text = step.render_step([result], presets.bench_presets()["smoke"])
     row = next(line for line in text.splitlines() if line.startswith("| ours"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[0] == "ours (stretch not taken)"
@@ -74,14 +78,14 @@ def test_running_peak_rss_forgets_what_came_before_the_reset():
     # kernel's high-water mark drops below a freed 300 MB buffer, and a new 100 MB buffer
     # shows in it again. (Skipped where /proc cannot reset the counter.)
     big = np.ones(300 * 2**20, np.uint8)
-    before = bench.running_peak_rss_mb()
+    before = timing.running_peak_rss_mb()
     del big
-    if not bench.reset_peak_rss():
+    if not timing.reset_peak_rss():
         pytest.skip("this kernel cannot reset the peak RSS (/proc/self/clear_refs)")
-    after_reset = bench.running_peak_rss_mb()
+    after_reset = timing.running_peak_rss_mb()
     assert after_reset < before - 250
     small = np.ones(100 * 2**20, np.uint8)
-    assert bench.running_peak_rss_mb() > after_reset + 90
+    assert timing.running_peak_rss_mb() > after_reset + 90
     del small
 
 
@@ -97,7 +101,7 @@ def test_release_freed_heap_returns_fragmented_free_memory():
     kept = blocks[::16]
     del blocks
     freed = rss_mb()
-    if not bench.release_freed_heap():
+    if not timing.release_freed_heap():
         pytest.skip("not glibc: no malloc_trim")
     assert rss_mb() < freed - 100
     assert sum(float(b[0]) for b in kept) == len(kept)  # the live blocks are untouched
@@ -107,32 +111,37 @@ def test_step_network_scales_the_checkpoint_for_the_stretch_branch():
     # Steps are timed on the shipped source checkpoint; its stretch-branch variant must give
     # exactly half of every depth (the ReLU head is positively homogeneous) and so a small scene,
     # while the plain checkpoint's prediction is a medium one (no stretch).
-    from experiments.configs import get_config
-    from pcal_jax.adapt import scene_size_flags
-
     model = make_model("default")
-    none, text_none = bench.step_network(model, "default", "none")
-    half, text_half = bench.step_network(model, "default", "stretch")
+    none, text_none = inputs.step_network(model, "default", "none")
+    half, text_half = inputs.step_network(model, "default", "stretch")
     assert "checkpoint" in text_none and "stretch" in text_half
-    images, _ = bench.rendered_batch(1, *model.config.resolution, style="target", seed=100)
+    images, _ = inputs.rendered_batch(1, *model.config.resolution, style="target", seed=100)
     predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
     d_none, d_half = (np.asarray(predict(v, jnp.asarray(images))) for v in (none, half))
-    np.testing.assert_allclose(d_half, bench.STRETCH_DEPTH_SCALE * d_none, rtol=1e-5, atol=1e-6)
-    cfg = get_config("default").adapt
-    assert [bool(f) for f in scene_size_flags(jnp.asarray(d_none[0]), cfg)] == [False, False]
-    assert [bool(f) for f in scene_size_flags(jnp.asarray(d_half[0]), cfg)] == [True, False]
+    np.testing.assert_allclose(d_half, inputs.STRETCH_DEPTH_SCALE * d_none, rtol=1e-5, atol=1e-6)
+    cfg = lib.preset_config("default")
+    assert [bool(f) for f in lib.scene_size(jnp.asarray(d_none[0]), cfg)] == [False, False]
+    assert [bool(f) for f in lib.scene_size(jnp.asarray(d_half[0]), cfg)] == [True, False]
     # No shipped checkpoint (the smoke model): random init with the branch's bias.
-    _, text = bench.step_network(make_model("smoke"), "smoke", "none")
+    _, text = inputs.step_network(make_model("smoke"), "smoke", "none")
     assert "random init" in text
 
 
 def test_cli_rejects_bad_arguments():
     with pytest.raises(SystemExit, match="unknown preset"):
-        bench.main(["--preset", "huge", "--no-write"])
+        cli.main(["--preset", "huge", "--no-write"])
     with pytest.raises(SystemExit, match="unknown sections"):
-        bench.main(["--preset", "smoke", "--sections", "speed", "--no-write"])
+        cli.main(["--preset", "smoke", "--sections", "speed", "--no-write"])
     with pytest.raises(SystemExit, match="unknown methods"):
-        bench.main(["--preset", "smoke", "--sections", "step", "--methods", "magic", "--no-write"])
+        cli.main(["--preset", "smoke", "--sections", "step", "--methods", "magic", "--no-write"])
+
+
+def test_every_section_has_one_study_and_its_tasks_exist():
+    assert sorted(cli.STUDIES) == sorted(presets.SECTIONS)
+    smoke = presets.bench_presets()["smoke"]
+    for name, study in cli.STUDIES.items():
+        plan = study.plan(smoke, smoke.methods, {"preset": "smoke"})
+        assert plan and all(task["kind"] in cli.TASKS for task, _ in plan), name
 
 
 # ------------------------------------------------------------------- data parallel
@@ -144,7 +153,7 @@ def test_sharded_step_equals_single_device_step():
     # The tests' persistent compilation cache (conftest) also serves the child on reruns.
     cache = {"JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir or ""),
              "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"} if jax.config.jax_compilation_cache_dir else {}
-    result = bench.run_child({"preset": "smoke", "kind": "devices", "devices": 2, "repeats": 1},
+    result = runner.run_child({"preset": "smoke", "kind": "devices", "devices": 2, "repeats": 1},
                              env={"XLA_FLAGS": flags, **cache}, timeout=300, echo=False)
     assert "error" not in result, result.get("error")
     assert result["devices"] == 2 and result["platform"] == "cpu"
@@ -198,36 +207,32 @@ def _first_layer_convs(jaxpr, out, *, into_conds=True):
 
 @pytest.fixture(scope="module")
 def smoke_setup():
-    from pcal_jax import adapt
-
-    preset = bench._bench_presets()["smoke"]
+    preset = presets.bench_presets()["smoke"]
     model = make_model(preset.model)
     variables = init_variables(model, jax.random.PRNGKey(0))
-    return preset, model, variables, adapt
+    return preset, model, variables
 
 
-@pytest.mark.parametrize("name", bench.ALL_METHODS)
+@pytest.mark.parametrize("name", ALL_METHODS)
 def test_required_work_is_what_the_step_computes(smoke_setup, name):
-    from pcal_jax.methods import get_method
-
-    preset, model, variables, adapt = smoke_setup
+    preset, model, variables = smoke_setup
     config = preset.adapt
-    method = get_method(name)
-    b, n = config.batch_size, config.num_views
+    knobs = lib.knobs(config)
+    method = lib.get_method(name)
+    b, n = knobs.batch_size, knobs.num_views
     h, w = model.config.resolution
     batch = {"images": jnp.zeros((b, h, w, 3)), "weights": jnp.ones((b,))}
     for key in method.requires:
         batch[key] = jnp.zeros((b, h, w, 3)) if key.endswith("images") else jnp.ones((b, h, w))
-    state = adapt.init_state(method, variables, config)
-    step = adapt.make_adapt_step(method, model, config, compiler_options={})  # {}: nestable in make_jaxpr
-    jaxpr = jax.make_jaxpr(step)(state, batch, jax.random.PRNGKey(0)).jaxpr
+    adapter = lib.make_adapter(method, model, config, compiler_options={})  # {}: nestable in make_jaxpr
+    jaxpr = jax.make_jaxpr(adapter.step)(adapter.init(variables), batch, jax.random.PRNGKey(0)).jaxpr
     found = _first_layer_convs(jaxpr, {"fwd": [], "dw": []})
-    work = bench.required_work(name, b, n, pseudo_label_rotations=config.pseudo_label_rotations)
+    work = presets.required_work(name, b, n, pseudo_label_rotations=knobs.pseudo_label_rotations)
     assert Counter(found["fwd"]) == Counter(nb for _, nb in work), (name, found, work)
     assert Counter(found["dw"]) == Counter(nb for kind, nb in work if kind == "fwdbwd"), (name, found, work)
     # Without the stretch branch (a batch of mid-sized scenes), what always runs.
     always = _first_layer_convs(jaxpr, {"fwd": [], "dw": []}, into_conds=False)
-    work = bench.required_work(name, b, n, pseudo_label_rotations=config.pseudo_label_rotations, stretch_taken=False)
+    work = presets.required_work(name, b, n, pseudo_label_rotations=knobs.pseudo_label_rotations, stretch_taken=False)
     assert Counter(always["fwd"]) == Counter(nb for _, nb in work), (name, always, work)
 
 
@@ -245,34 +250,82 @@ def test_trace_exclusive_times_of_a_nested_trace(tmp_path):
     path.parent.mkdir(parents=True)
     with gzip.open(path, "wt") as f:
         json.dump({"traceEvents": events}, f)
-    got = bench.trace_exclusive_us(str(tmp_path), reps=2)
+    got = profile.trace_exclusive_us(str(tmp_path), reps=2)
     assert dict(got) == {"outer": 25.0, "a": 15.0, "b": 7.5, "c": 2.5, "d": 15.0}
 
 
 def test_hlo_sources_attribute_instructions_to_their_functions():
     def f(x, y):
-        _, idx = pointcloud.knn(x, y, 3, chunk=16)
+        _, idx = lib.knn(x, y, 3, chunk=16)
         return jnp.sum(idx) + jnp.sum(jnp.sin(x))
 
     x = jnp.ones((32, 3))
     text = jax.jit(f).lower(x, x).compile().as_text()
-    sources = bench.hlo_sources(text)
+    sources = profile.hlo_sources(text)
     # chunk 16 < 32 queries: a lax.map, i.e. a while loop — a container, not counted itself.
-    containers = bench.hlo_containers(text)
+    containers = profile.hlo_containers(text)
     assert containers and all(n.startswith("while") for n in containers), containers
-    cats = {name: bench.categorize(stack) for name, stack in sources.items()}
+    cats = {name: profile.categorize(stack) for name, stack in sources.items()}
     topk = [n for n in sources if any(fn.startswith("_select_neighbours") for _, fn in sources[n])]
-    assert topk, "no instruction was traced back to pointcloud._select_neighbours"
+    assert topk, "no instruction was traced back to knn._select_neighbours"
     assert all(cats[n] == "kNN search" for n in topk)
     # The native grid search (a custom call) is attributed to the kNN as well.
-    grid = jax.jit(lambda q, r: pointcloud.knn(q, r, 3, ref_grid=(8, 16))).lower(x, jnp.ones((128, 3)))
-    grid_sources = bench.hlo_sources(grid.compile().as_text())
+    grid = jax.jit(lambda q, r: lib.knn(q, r, 3, ref_grid=(8, 16), backend="grid")).lower(x, jnp.ones((128, 3)))
+    grid_sources = profile.hlo_sources(grid.compile().as_text())
     calls = [n for n, stack in grid_sources.items() if any("pcal_jax/native/" in f for f, _ in stack)]
     assert bool(calls) == native.enabled()
-    assert all(bench.categorize(grid_sources[n]) == "kNN search" for n in calls)
-    assert bench.categorize([("/x/pcal_jax/model.py", "UNet.__call__")]) == "network (fwd + bwd)"
-    assert bench.categorize([("/x/optax/_src/transform.py", "update")]) == "optimizer update"
-    assert bench.categorize([("op_name:", "")]) == "unattributed (no source info)"
+    assert all(profile.categorize(grid_sources[n]) == "kNN search" for n in calls)
+    assert profile.categorize([("/x/pcal_jax/model.py", "UNet.__call__")]) == "network (fwd + bwd)"
+    assert profile.categorize([("/x/optax/_src/transform.py", "update")]) == "optimizer update"
+    assert profile.categorize([("op_name:", "")]) == "unattributed (no source info)"
+
+
+# ------------------------------------------------------------------- the full-resolution reference
+
+
+def _numpy_weighted_full(depth, view_depth, view_valid, rotation, translation, k, max_sq_dist):
+    """The subsample section's reference in float64 NumPy, by brute force: every valid pixel of D̂
+    a query weighted by cos(latitude), PCA normals of its k nearest D̂ points moved by R⁻¹, the
+    k nearest valid view points, pairs at or beyond ``max_sq_dist`` dropped. Also: the share cut."""
+    h, w = depth.shape
+    weight = np.cos(np.asarray(sphere.pixel_lonlat(h, w)[1], np.float64)).reshape(-1)
+    p = np.asarray(sphere.depth_to_points(depth), np.float64).reshape(-1, 3)
+    ok = np.asarray(depth).reshape(-1) > 0
+    y = np.asarray(sphere.depth_to_points(view_depth), np.float64).reshape(-1, 3)
+    y = y[(np.asarray(view_valid) & (np.asarray(view_depth) > 0)).reshape(-1)]
+    r, t = np.asarray(rotation, np.float64), np.asarray(translation, np.float64)
+    x = (p - t) @ r  # Rᵀ (p − t), row-wise
+    sums, cut = np.zeros(4), 0
+    for sl in (slice(i, i + 512) for i in range(0, len(p), 512)):
+        near = p[ok][np.argsort(((p[sl, None] - p[ok][None]) ** 2).sum(-1), axis=1)[:, :k]]
+        centred = near - near.mean(1, keepdims=True)
+        normals = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))[1][:, :, 0] @ np.linalg.inv(r).T
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        dist = ((x[sl, None] - y[None]) ** 2).sum(-1)
+        order = np.argsort(dist, axis=1)[:, :k]
+        nearest = dist[np.arange(len(order)), order[:, 0]]
+        used = ok[sl] & (nearest < max_sq_dist)
+        cut += int((ok[sl] & ~used).sum())
+        wi = weight[sl] * used
+        plane = np.abs(np.einsum("ni,nki->nk", normals, y[order] - x[sl, None]))
+        sums += [(wi * nearest).sum(), wi.sum(), (wi[:, None] * plane).sum(), wi.sum() * k]
+    return sums[0] / sums[1], sums[2] / sums[3], cut / ok.sum()
+
+
+@pytest.mark.parametrize("height,width", [(24, 48), (32, 128)])  # brute-force / grid search of the view
+def test_weighted_full_reference_is_its_numpy_definition(height, width):
+    images, depths = inputs.rendered_batch(1, height, width, seed=300)
+    image, depth = jnp.asarray(images[0]), jnp.asarray(depths[0]).at[:3].set(0.0)  # invalid rows
+    rotation, translation = warp.sample_relative_pose(jax.random.PRNGKey(1), max_translation=0.5)
+    _, view_depth, view_valid = warp.synthesize_view(image, depth, rotation, translation)
+    view_depth = view_depth * 1.05  # a prediction error: queries sit off the view's surface
+    got = jax.jit(lambda d, v: knn.weighted_full_chamfer_normal(
+        d, v, view_valid, rotation, translation, num_neighbors=15, max_sq_dist=0.05))(depth, view_depth)
+    chamfer, normal, cut = _numpy_weighted_full(depth, view_depth, view_valid, rotation, translation, 15, 0.05)
+    assert 0 < cut < 0.5, cut  # the outlier cut is exercised
+    np.testing.assert_allclose(float(got[0]), chamfer, rtol=1e-5)
+    # Normals where the PCA is ill-conditioned (edges, corners) differ between float32 and float64.
+    np.testing.assert_allclose(float(got[1]), normal, rtol=2e-3)
 
 
 # ------------------------------------------------------------------- the speed paths
@@ -342,7 +395,7 @@ def test_knn_ranking_ignores_garbage_in_invalid_references():
     ref_bad = ref.copy()
     ref_bad[~valid] = np.nan  # invalid slots may hold anything
     query = rng.normal(size=(20, 3)).astype(np.float32)
-    sq, idx = jax.jit(pointcloud.knn, static_argnums=2)(jnp.asarray(query), jnp.asarray(ref_bad), 4,
+    sq, idx = jax.jit(knn_lib.knn, static_argnums=2)(jnp.asarray(query), jnp.asarray(ref_bad), 4,
                                                        ref_valid=jnp.asarray(valid))
     full = ((query[:, None].astype(np.float64) - ref[None]) ** 2).sum(-1)
     full[:, ~valid] = np.inf
@@ -358,8 +411,9 @@ def test_grid_knn_equals_numpy_brute_force(height, width, search):
         pytest.skip("native kernels not built here")
     with contextlib.nullcontext() if search == "native" else native.disabled():
         _check_grid_knn(height, width)
-        # A new function object each time: jit would reuse the traces of pointcloud.knn itself.
-        calls = jax.jit(functools.partial(pointcloud.knn), static_argnums=2, static_argnames="ref_grid").lower(
+        # A new function object each time: jit would reuse the traces of knn.knn itself.
+        calls = jax.jit(functools.partial(knn_lib.knn, backend="grid"), static_argnums=2,
+                        static_argnames="ref_grid").lower(
             jnp.zeros((4, 3)), jnp.zeros((height * width, 3)), 3, ref_grid=(height, width)).as_text()
         assert ("pcal_grid_knn" in calls) == (search == "native")
 
@@ -378,7 +432,8 @@ def _check_grid_knn(height, width):
     valid[: width * 2] = False  # whole invalid rows: empty tiles
     query = np.concatenate([cloud[rng.choice(len(cloud), 40)] + rng.normal(scale=0.05, size=(40, 3)),
                             rng.normal(scale=10.0, size=(8, 3)), cloud[valid][:4]]).astype(np.float32)
-    knn = jax.jit(functools.partial(pointcloud.knn), static_argnums=2, static_argnames=("chunk", "ref_grid"))
+    knn = jax.jit(functools.partial(knn_lib.knn, backend="grid"), static_argnums=2,
+                  static_argnames=("chunk", "ref_grid"))
     for k in (1, 15):
         sq, idx = knn(jnp.asarray(query), jnp.asarray(cloud), k, ref_valid=jnp.asarray(valid), chunk=16,
                       ref_grid=(height, width))
@@ -396,75 +451,48 @@ def _check_grid_knn(height, width):
     assert np.isfinite(np.asarray(sq)[:, :3]).all() and np.isinf(np.asarray(sq)[:, 3:]).all()
     assert (np.asarray(idx)[:, 3:] == -1).all() and set(np.asarray(idx)[:, :3].ravel()) == {5, 77, 300}
     with pytest.raises(ValueError, match="ref_grid"):
-        pointcloud.knn(jnp.asarray(query), jnp.asarray(cloud), 3, ref_grid=(height, width + 1))
-    assert pointcloud._tile_edge(height, width) == (16 if height * width > 512 * 64 else 8)
+        knn_lib.knn(jnp.asarray(query), jnp.asarray(cloud), 3, ref_grid=(height, width + 1))
+    assert knn_lib._tile_edge(height, width) == (16 if height * width > 512 * 64 else 8)
 
 
 def test_reduce_window_variant_is_the_model_max_pool():
     # The xla section's maxpool_reduce_window variant must compute what model.max_pool_3x3
     # does, values and gradient, or its timing compares different networks.
-    from pcal_jax.model import max_pool_3x3
-
     x = jnp.round(jax.random.normal(jax.random.PRNGKey(0), (2, 8, 16, 3)), 1)  # with ties
-    np.testing.assert_array_equal(jax.jit(bench._max_pool_reduce_window)(x), jax.jit(max_pool_3x3)(x))
+    np.testing.assert_array_equal(jax.jit(network.max_pool_reduce_window)(x), jax.jit(max_pool_3x3)(x))
     g = jax.random.normal(jax.random.PRNGKey(1), x.shape)
-    grads = [jax.jit(jax.grad(lambda x, f=f: jnp.sum(f(x) * g)))(x) for f in (bench._max_pool_reduce_window, max_pool_3x3)]
+    grads = [jax.jit(jax.grad(lambda x, f=f: jnp.sum(f(x) * g)))(x) for f in (network.max_pool_reduce_window, max_pool_3x3)]
     np.testing.assert_allclose(grads[0], grads[1], atol=1e-6)
 
 
-# ------------------------------------------------------------------- PyTorch reference
-
-
-def test_torch_unet_computes_the_flax_unet():
-    torch = pytest.importorskip("torch")
-    from pcal_jax.convert import import_pano3d_state_dict
-
-    model = make_model("smoke")
-    torch.manual_seed(0)
-    net = bench.torch_unet(model.config).eval()
-    with torch.no_grad():
-        for module in net.modules():
-            if isinstance(module, torch.nn.BatchNorm2d):  # non-trivial statistics and affine
-                module.running_mean.uniform_(-0.2, 0.2)
-                module.running_var.uniform_(0.5, 1.5)
-                module.weight.uniform_(0.5, 1.5)
-                module.bias.uniform_(-0.1, 0.1)
-    variables, config, report = import_pano3d_state_dict(net.state_dict())
-    assert config == model.config and report["filters_checked"] == len(model.config.features)
-    images = np.random.default_rng(3).uniform(size=(2, 16, 32, 3)).astype(np.float32)
-    want = np.asarray(jax.jit(lambda v, x: model.apply(v, x, train=False))(variables, jnp.asarray(images)))
-    with torch.no_grad():
-        got = net(torch.from_numpy(images).permute(0, 3, 1, 2).contiguous()).numpy()
-    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+# ------------------------------------------------------------------- network studies
 
 
 def test_maxpool_section_compares_the_same_network_both_ways():
-    result = bench.task_maxpool({"preset": "smoke", "batches": [2], "repeats": 1})
+    result = network.task_maxpool({"preset": "smoke", "batches": [2], "repeats": 1})
     (row,) = result["rows"]
     assert row["grad_rel_diff"] < 1e-5, row  # the same gradient: a timing of the same network
     assert row["reduce_window_s"] > 0 and row["slices_s"] > 0
-    from pcal_jax import model as model_lib
-
-    assert model_lib.max_pool_3x3 is not bench._max_pool_reduce_window  # restored after the task
-    text = bench.render_maxpool([result], bench._bench_presets()["smoke"])
+    assert model_lib.max_pool_3x3 is not network.max_pool_reduce_window  # restored after the task
+    text = network.render_maxpool([result], presets.bench_presets()["smoke"])
     assert "| 2 |" in text and "speed-up" in text
 
 
 def test_ynn_section_compiles_one_lowering_both_ways():
-    result = bench.task_ynn({"preset": "smoke", "batches": [2], "repeats": 1})
+    result = network.task_ynn({"preset": "smoke", "batches": [2], "repeats": 1})
     assert [(r["kind"], r["batch"]) for r in result["rows"]] == [("fwd", 2), ("fwdbwd", 2)]
     for row in result["rows"]:
         assert row["rel_diff"] < 1e-5, row  # the same network, only the kernels differ
         assert row["ynn_fusions"]["project"] == 0, row
         assert row["xla_default_s"] > 0 and row["project_s"] > 0
-    text = bench.render_ynn([result], bench._bench_presets()["smoke"])
+    text = network.render_ynn([result], presets.bench_presets()["smoke"])
     assert "| fwdbwd | 2 |" in text and "xla_cpu_experimental_ynn_fusion_type" in text
 
 
 def test_remat_section_measures_the_same_gradient_under_each_policy():
-    result = bench.task_remat({"preset": "smoke", "repeats": 1})
+    result = network.task_remat({"preset": "smoke", "repeats": 1})
     assert set(result["time_s"]) == {"none", "dots_saveable", "nothing_saveable"}
     assert result["rel_diff"] < 1e-5, result  # rematerialising recomputes, it does not change the gradient
     assert all(v is None or v >= 0 for v in result["temp_mb"].values())
-    text = bench.render_remat([result], bench._bench_presets()["smoke"])
+    text = network.render_remat([result], presets.bench_presets()["smoke"])
     assert "| dots_saveable |" in text

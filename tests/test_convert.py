@@ -1,10 +1,8 @@
-"""Pano3D weight import: a PyTorch UNet of Pano3D's layout (written here) and ours give the same depth.
+"""Pano3D weight import: a PyTorch UNet of Pano3D's layout and ours give the same depth.
 
-The reference network is built from Pano3D's construction rules (``enc`` / ``down`` /
-``bottleneck`` / ``up`` / ``dec`` / ``pred`` ModuleDicts and Sequentials, ReLU then
-BatchNorm, the anti-aliased max-pool with a registered blur buffer, bilinear ×2 then a 1×1
-projection), at the smoke preset's width, with random weights and BatchNorm statistics so
-that no layer is an identity. Both run in eval mode on the same images.
+The reference network is ``experiments.bench.torch_unet`` (built from Pano3D's construction
+rules; the bench times the same module), at the smoke preset's width, with random weights and
+BatchNorm statistics so that no layer is an identity. Both run in eval mode on the same images.
 """
 
 from __future__ import annotations
@@ -21,8 +19,8 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
-nn = torch.nn
 
+from experiments.bench import torch_unet  # noqa: E402  (needs torch)
 from pcal_jax import convert  # noqa: E402
 from pcal_jax.checkpoint import ArchitectureMismatchError, load_checkpoint  # noqa: E402
 from pcal_jax.model import MODEL_PRESETS, make_model  # noqa: E402
@@ -35,97 +33,11 @@ H, W = 16, 32
 # --------------------------------------------------------------------------- the PyTorch reference
 
 
-class AAMaxPool(nn.Module):
-    """Max-pool 3x3 stride 1 pad 1, reflect-pad 1, depthwise [1,2,1]x[1,2,1]/16 blur with stride 2."""
-
-    def __init__(self, channels):
-        super().__init__()
-        self.pool = nn.MaxPool2d(3, stride=1, padding=1)
-        self.pad = nn.ReflectionPad2d(1)
-        a = torch.tensor([1.0, 2.0, 1.0])
-        blur = a[:, None] * a[None, :]
-        self.register_buffer("filter", (blur / blur.sum())[None, None].repeat(channels, 1, 1, 1))
-
-    def forward(self, x):
-        return nn.functional.conv2d(self.pad(self.pool(x)), self.filter, stride=2, groups=x.shape[1])
-
-
-class ReluBN(nn.Module):
-    def __init__(self, channels):
-        super().__init__()
-        self.bn = nn.BatchNorm2d(channels, eps=1e-5)
-
-    def forward(self, x):
-        return self.bn(torch.relu(x))
-
-
-class ConvBlock(nn.Module):
-    def __init__(self, cin, cout):
-        super().__init__()
-        self.conv = nn.Conv2d(cin, cout, 3, padding=1)
-        self.activation = ReluBN(cout)
-
-    def forward(self, x):
-        return self.activation(self.conv(x))
-
-
-class Prediction(nn.Module):
-    def __init__(self, cin):
-        super().__init__()
-        self.conv = nn.Conv2d(cin, 1, 1)
-
-    def forward(self, x):
-        return torch.relu(self.conv(x))
-
-
-class Pano3DUNet(nn.Module):
-    def __init__(self, features=(4, 8), bottleneck=16, blocks=2, bottleneck_blocks=2):
-        super().__init__()
-        self.enc, self.down = nn.ModuleDict(), nn.ModuleDict()
-        cin = 3
-        for f in features:
-            block = nn.Sequential()
-            for i in range(blocks):
-                block.add_module(f"enc{f}_{i}", ConvBlock(cin if i == 0 else f, f))
-            self.enc[f"enc_block{f}"] = block
-            self.down[f"down{f}"] = AAMaxPool(f)
-            cin = f
-        self.bottleneck = nn.Sequential()
-        for i in range(bottleneck_blocks):
-            self.bottleneck.add_module(f"bottleneck{i}", ConvBlock(features[-1] if i == 0 else bottleneck, bottleneck))
-        self.up, self.dec = nn.ModuleDict(), nn.ModuleDict()
-        for f in reversed(features):
-            self.up[f"up{f}"] = nn.Sequential(nn.Upsample(scale_factor=2, mode="bilinear", align_corners=False),
-                                              nn.Conv2d(2 * f, f, 1, bias=False))
-            block = nn.Sequential()
-            for i in range(blocks):
-                block.add_module(f"dec{f}_{i}", ConvBlock(2 * f if i == 0 else f, f))
-            self.dec[f"dec_block{f}"] = block
-        self.pred = Prediction(features[0])
-
-    def forward(self, x):
-        skips = []
-        for enc, down in zip(self.enc.values(), self.down.values()):
-            skips.append(enc(x))
-            x = down(skips[-1])
-        x = self.bottleneck(x)
-        for up, dec, skip in zip(self.up.values(), self.dec.values(), reversed(skips)):
-            x = dec(torch.cat([up(x), skip], dim=1))
-        return self.pred(x)[:, 0]
-
-
 def reference_network(seed=0):
     """The PyTorch reference with random weights and BatchNorm statistics, in eval mode."""
     torch.manual_seed(seed)
-    net = Pano3DUNet()
+    net = torch_unet.randomize_batch_norm(torch_unet.torch_unet(SMOKE))
     with torch.no_grad():
-        for module in net.modules():
-            if isinstance(module, nn.BatchNorm2d):
-                module.running_mean.uniform_(-0.3, 0.3)
-                module.running_var.uniform_(0.5, 2.0)
-                module.weight.uniform_(0.5, 1.5)
-                module.bias.uniform_(-0.2, 0.2)
-                module.num_batches_tracked.fill_(7)
         # The last decoder features vary little around their mean at init: amplify them so the
         # depth varies across the image (std ~0.1 m), and shift it to stay above the final ReLU.
         net.pred.conv.weight.mul_(30.0)
@@ -210,7 +122,7 @@ def test_missing_unexpected_and_misshaped_keys_are_named(setup):
 
 def _save_as_foreign_module(net, path, module_name="moai_not_installed_unet"):
     """torch.save the whole module as if its classes came from a package that is not installed."""
-    classes = {type(m) for m in net.modules() if type(m).__module__ == __name__}
+    classes = {type(m) for m in net.modules() if type(m).__module__ == torch_unet.__name__}
     fake = types.ModuleType(module_name)
     originals = {c: c.__module__ for c in classes}
     sys.modules[module_name] = fake

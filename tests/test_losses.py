@@ -5,6 +5,8 @@ of a tiny toy network, and NumPy versions of the flips, rolls and RMSEs the loss
 built from. Shapes are tiny (16x32, 32x64) so the file stays fast on a shared 2-core CPU.
 """
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -93,9 +95,14 @@ def test_masked_rmse_matches_numpy_and_has_nan_free_gradients():
 # ---------------------------------------------------------------------- Chamfer / normal
 
 
+def options(**kwargs):
+    return losses.ChamferNormalOptions(**kwargs)
+
+
 @pytest.fixture(scope="module")
 def geometry():
-    return jax.jit(losses.chamfer_normal_loss, static_argnames=("num_points", "num_neighbors", "chunk"))
+    # The options are a frozen (hashable) dataclass: a static argument of the jitted loss.
+    return jax.jit(losses.chamfer_normal_loss, static_argnames="options")
 
 
 @pytest.fixture(scope="module")
@@ -107,13 +114,36 @@ def moved_room():
     return depth, view_depth, jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32)
 
 
+def test_chamfer_normal_options_defaults_and_validation():
+    # The official values (15 neighbours, the 0.5 m² outlier cut) and the paper's M = 4096.
+    assert losses.ChamferNormalOptions() == options(num_points=4096, num_neighbors=15, max_sq_dist=0.5, chunk=1024,
+                                                    scale_invariant=False)
+    a, b = options(num_points=256), options(num_points=256)
+    assert a == b and hash(a) == hash(b) and a != options(num_points=512)  # usable as a static argument
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        a.num_points = 512
+    for name, bad in (("num_points", 0), ("num_points", -3), ("num_neighbors", True), ("num_neighbors", 2.0),
+                      ("chunk", 0), ("chunk", "64")):
+        with pytest.raises(ValueError, match=rf"ChamferNormalOptions\.{name} must be a positive integer"):
+            options(**{name: bad})
+    for bad in (0.0, -0.5, float("nan"), "0.5", False):
+        with pytest.raises(ValueError, match=r"ChamferNormalOptions\.max_sq_dist must be a positive number"):
+            options(max_sq_dist=bad)
+    assert options(max_sq_dist=1).max_sq_dist == 1  # an int is a number
+    for bad in ("no", 1, None):
+        with pytest.raises(TypeError, match="scale_invariant must be True or False"):
+            options(scale_invariant=bad)
+
+
 def test_geometry_losses_vanish_for_the_true_depth_and_grow_with_scale_error(geometry, moved_room):
     depth, view_depth, R, t = moved_room
     valid = jnp.ones((H, W), bool)
     key = jax.random.PRNGKey(0)
-    values = {s: geometry(key, depth * s, view_depth, valid, R, t, num_points=1024) for s in (0.8, 1.0, 1.1, 1.25)}
-    chamfer = {s: float(v[0]) for s, v in values.items()}
-    normal = {s: float(v[1]) for s, v in values.items()}
+    values = {s: geometry(key, depth * s, view_depth, valid, R, t, options=options(num_points=1024))
+              for s in (0.8, 1.0, 1.1, 1.25)}
+    assert all(isinstance(v, losses.ChamferNormal) and v.chamfer.shape == v.normal.shape == () for v in values.values())
+    chamfer = {s: float(v.chamfer) for s, v in values.items()}
+    normal = {s: float(v.normal) for s, v in values.items()}
     # True depth: only the sampling gap between two sets of M points on the same walls
     # (≈ (pixel spacing)² / 4 at 32x64) and wall corners for the normals.
     assert chamfer[1.0] < 0.03 and normal[1.0] < 0.07, (chamfer, normal)
@@ -122,19 +152,65 @@ def test_geometry_losses_vanish_for_the_true_depth_and_grow_with_scale_error(geo
     assert chamfer[0.8] > 3 * chamfer[1.0] and normal[0.8] > 3 * normal[1.0]
 
 
-def test_single_losses_equal_the_shared_one(geometry, moved_room):
+def np_chamfer_normal(depth, view_depth, view_valid, R, t, valid, k, max_sq_dist):
+    """Both terms in float64 NumPy with brute-force neighbours, every valid pixel of D̂ a query
+    (what the loss draws when num_points >= H·W): PCA normals of D̂'s k nearest points, moved
+    by R⁻¹ n; Chamfer over the x whose nearest view point is closer than the cut; the normal
+    term over those x and their k nearest view points."""
+    rays = analytic.rays(*depth.shape)
+    depth, view_depth = np.asarray(depth, np.float64), np.asarray(view_depth, np.float64)
+    R, t = np.asarray(R, np.float64), np.asarray(t, np.float64)
+    ok = np.asarray(valid) & (depth > 0)
+    p = (rays * depth[..., None])[ok]
+    nb = np.argsort(((p[:, None] - p[None]) ** 2).sum(-1), axis=1, kind="stable")[:, :k]
+    centred = p[nb] - p[nb].mean(axis=1, keepdims=True)
+    normals = np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))[1][:, :, 0]
+    normals = np.where((normals * p).sum(-1, keepdims=True) > 0, -normals, normals)  # toward the camera
+    x = (p - t) @ R  # Rᵀ (p − t), row-wise
+    y = (rays * view_depth[..., None])[np.asarray(view_valid) & (view_depth > 0)]
+    d = ((x[:, None] - y[None]) ** 2).sum(-1)
+    order = np.argsort(d, axis=1, kind="stable")[:, :k]
+    nearest = d[np.arange(len(x)), order[:, 0]]
+    used = nearest < max_sq_dist
+    moved = normals @ np.linalg.inv(R).T
+    moved /= np.linalg.norm(moved, axis=-1, keepdims=True)
+    plane = np.abs(np.einsum("mi,mki->mk", moved, y[order] - x[:, None]))
+    return nearest[used].mean(), plane[used].mean(), used.mean()
+
+
+@pytest.mark.parametrize("max_sq_dist", [0.5, 0.03])  # 0.03 m²: the cut removes about half the pairs
+def test_chamfer_normal_loss_is_the_numpy_brute_force_when_every_pixel_is_drawn(geometry, moved_room, max_sq_dist):
+    depth, view_depth, R, t = moved_room
+    rng = np.random.default_rng(6)
+    valid = rng.random((H, W)) > 0.15
+    view_valid = rng.random((H, W)) > 0.1
+    pred = depth * 1.1
+    k = 8
+    # num_points above H·W: min(M, H·W) points are drawn without replacement, i.e. every valid pixel.
+    got = geometry(jax.random.PRNGKey(3), pred, view_depth, jnp.asarray(view_valid), R, t, valid=jnp.asarray(valid),
+                   options=options(num_points=H * W + 100, num_neighbors=k, max_sq_dist=max_sq_dist))
+    cham, normal, share = np_chamfer_normal(pred, view_depth, view_valid, R, t, valid, k, max_sq_dist)
+    assert (share == 1.0) if max_sq_dist == 0.5 else (0.2 < share < 0.9), share
+    np.testing.assert_allclose(float(got.chamfer), cham, rtol=1e-5)
+    np.testing.assert_allclose(float(got.normal), normal, rtol=2e-4)  # float32 PCA vs float64 eigh
+    # The Chamfer term is the nearest of the k neighbours: independent of k.
+    fewer = geometry(jax.random.PRNGKey(3), pred, view_depth, jnp.asarray(view_valid), R, t, valid=jnp.asarray(valid),
+                     options=options(num_points=H * W + 100, num_neighbors=3, max_sq_dist=max_sq_dist))
+    np.testing.assert_allclose(float(fewer.chamfer), float(got.chamfer), rtol=1e-6)
+
+
+def test_the_key_drives_the_subsampling_and_the_chamfer_term_ignores_k(geometry, moved_room):
     depth, view_depth, R, t = moved_room
     valid = jnp.ones((H, W), bool)
     key = jax.random.PRNGKey(3)
-    both = geometry(key, depth * 1.1, view_depth, valid, R, t, num_points=512, num_neighbors=8)
-    cham = jax.jit(losses.chamfer_loss, static_argnames="num_points")(key, depth * 1.1, view_depth, valid, R, t,
-                                                                       num_points=512)
-    norm = jax.jit(losses.normal_loss, static_argnames=("num_points", "num_neighbors"))(
-        key, depth * 1.1, view_depth, valid, R, t, num_points=512, num_neighbors=8)
-    np.testing.assert_allclose(cham, both[0], rtol=1e-6)
-    np.testing.assert_allclose(norm, both[1], rtol=1e-6)
-    other = geometry(jax.random.PRNGKey(4), depth * 1.1, view_depth, valid, R, t, num_points=512, num_neighbors=8)
-    assert float(other[0]) != float(both[0])  # the key drives the subsampling
+    both = geometry(key, depth * 1.1, view_depth, valid, R, t, options=options(num_points=512, num_neighbors=8))
+    # Chamfer alone is ``.chamfer`` whatever k: the nearest neighbour is the first of the k.
+    alone = geometry(key, depth * 1.1, view_depth, valid, R, t, options=options(num_points=512, num_neighbors=3))
+    np.testing.assert_allclose(float(alone.chamfer), float(both.chamfer), rtol=1e-6)
+    assert float(alone.normal) != float(both.normal)
+    other = geometry(jax.random.PRNGKey(4), depth * 1.1, view_depth, valid, R, t,
+                     options=options(num_points=512, num_neighbors=8))
+    assert float(other.chamfer) != float(both.chamfer)  # the key drives the subsampling
 
 
 def _np_mean_sq_range(depth, valid):
@@ -143,17 +219,16 @@ def _np_mean_sq_range(depth, valid):
     return float((w * depth**2).sum() / w.sum())
 
 
-def test_scale_invariant_geometry_divides_by_the_mean_squared_range(moved_room):
+def test_scale_invariant_geometry_divides_by_the_mean_squared_range(geometry, moved_room):
     depth, view_depth, R, t = moved_room
     valid = jnp.ones((H, W), bool)
     key = jax.random.PRNGKey(5)
-    fn = jax.jit(losses.chamfer_normal_loss, static_argnames=("num_points", "scale_invariant"))
-    plain = fn(key, depth * 1.1, view_depth, valid, R, t, num_points=512)
-    normed = fn(key, depth * 1.1, view_depth, valid, R, t, num_points=512, scale_invariant=True)
+    plain = geometry(key, depth * 1.1, view_depth, valid, R, t, options=options(num_points=512))
+    normed = geometry(key, depth * 1.1, view_depth, valid, R, t, options=options(num_points=512, scale_invariant=True))
     r2 = 0.5 * (_np_mean_sq_range(np.asarray(depth) * 1.1, np.ones((H, W))) +
                 _np_mean_sq_range(np.asarray(view_depth), np.ones((H, W))))
-    np.testing.assert_allclose(float(normed[0]), float(plain[0]) / r2, rtol=1e-5)
-    np.testing.assert_allclose(float(normed[1]), float(plain[1]) / np.sqrt(r2), rtol=1e-5)
+    np.testing.assert_allclose(float(normed.chamfer), float(plain.chamfer) / r2, rtol=1e-5)
+    np.testing.assert_allclose(float(normed.normal), float(plain.normal) / np.sqrt(r2), rtol=1e-5)
 
 
 def test_scale_invariant_geometry_does_not_reward_shrinking_noisy_predictions(moved_room):
@@ -170,8 +245,8 @@ def test_scale_invariant_geometry_does_not_reward_shrinking_noisy_predictions(mo
     key = jax.random.PRNGKey(1)
 
     def total(s, scale_invariant):
-        c, n = losses.chamfer_normal_loss(key, s * noisy, s * noisy_view, valid, R, zero, num_points=512,
-                                          scale_invariant=scale_invariant)
+        c, n = losses.chamfer_normal_loss(key, s * noisy, s * noisy_view, valid, R, zero,
+                                          options=options(num_points=512, scale_invariant=scale_invariant))
         return c + n
 
     d_plain = jax.jit(jax.grad(lambda s: total(s, False)))(1.0)
@@ -182,7 +257,7 @@ def test_scale_invariant_geometry_does_not_reward_shrinking_noisy_predictions(mo
                                rtol=1e-4)
 
 
-def test_views_loss_is_the_single_view_loss_of_each_view(moved_room):
+def test_n_views_at_once_are_each_view_alone(moved_room):
     # One draw of D̂'s points shared by the views: with dense references the single-view
     # loss under the same key draws the same points, so each view's value must agree.
     depth, view_depth, R, t = moved_room
@@ -193,19 +268,27 @@ def test_views_loss_is_the_single_view_loss_of_each_view(moved_room):
     rotations = jnp.stack([R, stretch.stretch_transform(k), jnp.eye(3)])
     translations = jnp.stack([t, jnp.zeros(3), jnp.zeros(3)])
     key = jax.random.PRNGKey(4)
-    opts = dict(num_points=256, num_neighbors=8, scale_invariant=True)
-    many = jax.jit(lambda *a: losses.chamfer_normal_loss_views(key, *a, **opts))(
+    opts = options(num_points=256, num_neighbors=8, scale_invariant=True)
+    many = jax.jit(lambda *a: losses.chamfer_normal_loss(key, *a, options=opts))(
         depth, view_depths, valids, rotations, translations)
-    single = jax.jit(jax.vmap(lambda vd, vv, r, tt: losses.chamfer_normal_loss(key, depth, vd, vv, r, tt, **opts)))(
-        view_depths, valids, rotations, translations)
-    np.testing.assert_allclose(np.asarray(many), np.asarray(single), rtol=1e-5, atol=1e-7)
+    one = lambda vd, vv, r, tt: losses.chamfer_normal_loss(key, depth, vd, vv, r, tt, options=opts)
+    single = jax.jit(jax.vmap(one))(view_depths, valids, rotations, translations)
+    assert isinstance(many, losses.ChamferNormal) and many.chamfer.shape == many.normal.shape == (3,)
+    np.testing.assert_allclose(np.asarray(many.chamfer), np.asarray(single.chamfer), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(np.asarray(many.normal), np.asarray(single.normal), rtol=1e-5, atol=1e-7)
+    assert float(many.chamfer[2]) < float(many.chamfer[0])  # the identity view of D̂ itself: only the sampling gap
     with pytest.raises(ValueError, match="views disagree"):
-        losses.chamfer_normal_loss_views(key, depth, view_depths, valids, rotations[:2], translations, **opts)
+        losses.chamfer_normal_loss(key, depth, view_depths, valids, rotations[:2], translations, options=opts)
+    with pytest.raises(ValueError, match="views disagree"):
+        losses.chamfer_normal_loss(key, depth, view_depths, valids, rotations, translations[0], options=opts)
+    with pytest.raises(ValueError, match=r"\(N, H, W\)"):
+        losses.chamfer_normal_loss(key, depth, view_depths[None], valids[None], rotations, translations, options=opts)
 
 
 def test_normals_moved_into_the_view_are_the_normals_of_the_moved_cloud(moved_room):
     # Independent truth: PCA normals estimated afresh on the moved (rigid) or stretched cloud.
     from pcal_jax import pointcloud
+    from pcal_jax.losses import chamfer
 
     depth, _, R, t = moved_room
     points = sphere.depth_to_points(depth).reshape(-1, 3)
@@ -213,7 +296,7 @@ def test_normals_moved_into_the_view_are_the_normals_of_the_moved_cloud(moved_ro
     for rotation, translation, floor in ((R, t, 0.9999), (stretch.stretch_transform(1.3), jnp.zeros(3), 0.99)):
         moved = warp.transform_points(points, rotation, translation)
         fresh = np.asarray(pointcloud.estimate_normals(moved, 15))
-        carried = np.asarray(losses._transform_normals(normals, rotation))
+        carried = np.asarray(chamfer._transform_normals(normals, rotation))
         cos = np.abs(np.sum(fresh * carried, axis=-1))  # the sign is the camera's side: ignored
         np.testing.assert_allclose(np.linalg.norm(carried, axis=-1), 1.0, rtol=1e-5)
         # Rigid: every normal. Stretch: planar neighbourhoods (most of a box room's pixels).
@@ -221,42 +304,6 @@ def test_normals_moved_into_the_view_are_the_normals_of_the_moved_cloud(moved_ro
     wrong = np.asarray(pointcloud.estimate_normals(warp.transform_points(points, R, t), 15))
     walls = np.abs(np.asarray(normals)[:, 2]) < 0.5  # the yaw turns wall normals only
     assert np.median(np.abs(np.sum(wrong * np.asarray(normals), axis=-1))[walls]) < 0.9  # unrotated ones differ
-
-
-def test_view_scale_ratio_is_the_median_ratio_on_valid_pixels(moved_room):
-    depth, view_depth, R, t = moved_room
-    _, splat_depth, valid = jax.jit(warp.synthesize_view)(smooth_image(), depth, R, t)
-    assert 0.5 < float(valid.mean()) < 1.0  # a real view: some disocclusion holes
-    rng = np.random.default_rng(3)
-    biased = 1.07 * splat_depth * jnp.asarray(1 + 0.01 * rng.standard_normal((H, W)), jnp.float32)
-    biased = jnp.where(valid, biased, 100.0)  # what the network says in the holes is not counted
-    ratio = jax.jit(losses.view_scale_ratio)(biased, splat_depth, valid)
-    use = np.asarray(valid)
-    expected = np.median(np.asarray(biased)[use] / np.asarray(splat_depth)[use])
-    np.testing.assert_allclose(float(ratio), expected, rtol=1e-6)
-    assert abs(float(ratio) - 1.07) < 0.005
-    # No valid pixel (a stretch view's splat depth is 0): no rescaling.
-    assert float(losses.view_scale_ratio(biased, jnp.zeros((H, W)), valid)) == 1.0
-    # Under stop-gradient: the ratio never trains the network.
-    grad = jax.grad(lambda s: losses.view_scale_ratio(s * biased, splat_depth, valid))(1.0)
-    assert float(grad) == 0.0
-
-
-def test_aligning_the_view_scale_removes_a_view_bias_from_the_geometry_losses(moved_room):
-    # The true D̂ and a view predicted 8 % too far (the bias of the network on resampled
-    # views): the raw Chamfer sees a scale error, the aligned one the true geometry.
-    depth, view_depth, R, t = moved_room
-    _, splat_depth, valid = jax.jit(warp.synthesize_view)(smooth_image(), depth, R, t)
-    biased_view = 1.08 * view_depth
-    ratio = losses.view_scale_ratio(biased_view, splat_depth, valid)
-    ones = jnp.ones((H, W), bool)
-    key = jax.random.PRNGKey(2)
-    fn = jax.jit(losses.chamfer_normal_loss, static_argnames=("num_points",))
-    true = fn(key, depth, view_depth, ones, R, t, num_points=512)
-    raw = fn(key, depth, biased_view, ones, R, t, num_points=512)
-    aligned = fn(key, depth, biased_view / ratio, ones, R, t, num_points=512)
-    assert float(raw[0]) > 2 * float(true[0]) and float(raw[1]) > 2 * float(true[1]), (raw, true)
-    np.testing.assert_allclose(np.asarray(aligned), np.asarray(true), rtol=0.3, atol=2e-4)
 
 
 def test_a_stretch_is_a_valid_view_transform(geometry):
@@ -267,10 +314,12 @@ def test_a_stretch_is_a_valid_view_transform(geometry):
     _, stretched = room(scale=k)
     valid = jnp.ones((H, W), bool)
     key = jax.random.PRNGKey(1)
-    true = geometry(key, depth, stretched, valid, stretch.stretch_transform(k), jnp.zeros(3), num_points=1024)
-    wrong = geometry(key, depth, stretched, valid, jnp.eye(3), jnp.zeros(3), num_points=1024)
-    assert float(true[0]) < 0.03 and float(true[1]) < 0.07, true
-    assert float(wrong[0]) > 3 * float(true[0]) and float(wrong[1]) > 2 * float(true[1]), (true, wrong)
+    opts = options(num_points=1024)
+    true = geometry(key, depth, stretched, valid, stretch.stretch_transform(k), jnp.zeros(3), options=opts)
+    wrong = geometry(key, depth, stretched, valid, jnp.eye(3), jnp.zeros(3), options=opts)
+    assert float(true.chamfer) < 0.03 and float(true.normal) < 0.07, true
+    assert float(wrong.chamfer) > 3 * float(true.chamfer), (true, wrong)
+    assert float(wrong.normal) > 2 * float(true.normal), (true, wrong)
 
 
 def test_normal_loss_on_a_floor_is_the_height_error(geometry):
@@ -292,21 +341,26 @@ def test_normal_loss_on_a_floor_is_the_height_error(geometry):
     key = jax.random.PRNGKey(2)
     view_valid = view_depth > 0
     args = (view_depth, view_valid, jnp.asarray(R, jnp.float32), jnp.asarray(t, jnp.float32))
-    cham_true, normal_true = geometry(key, depth, *args, num_points=512)
+    opts = options(num_points=512)
+    cham_true, normal_true = geometry(key, depth, *args, options=opts)
     assert float(normal_true) < 1e-4 and float(cham_true) < 0.05
     s = 1.2
-    cham, normal = geometry(key, depth * s, *args, num_points=512)
+    cham, normal = geometry(key, depth * s, *args, options=opts)
     np.testing.assert_allclose(normal, (s - 1) * h, rtol=1e-3)
     assert float(cham) >= ((s - 1) * h) ** 2 * (1 - 1e-4)
     # A height error of 0.84 m puts every pair beyond 0.5 m²: all ignored, both losses 0.
-    cham, normal = geometry(key, depth * 1.7, *args, num_points=512)
+    cham, normal = geometry(key, depth * 1.7, *args, options=opts)
     assert float(cham) == 0.0 and float(normal) == 0.0
+    # ... and a cut above 0.84² = 0.71 m² keeps them: the normal term is the height error again.
+    cham, normal = geometry(key, depth * 1.7, *args, options=options(num_points=512, max_sq_dist=0.8))
+    np.testing.assert_allclose(normal, 0.7 * h, rtol=1e-3)
 
 
 def test_geometry_losses_with_nothing_valid_are_zero_with_finite_gradients(moved_room):
     depth, view_depth, R, t = moved_room
     f = jax.jit(jax.value_and_grad(lambda d, vd: sum(losses.chamfer_normal_loss(
-        jax.random.PRNGKey(0), d, vd, jnp.zeros((H, W), bool), R, t, num_points=256)), argnums=(0, 1)))
+        jax.random.PRNGKey(0), d, vd, jnp.zeros((H, W), bool), R, t, options=options(num_points=256))),
+        argnums=(0, 1)))
     value, grads = f(depth, view_depth)
     assert float(value) == 0.0 and all(np.isfinite(np.asarray(g)).all() for g in grads)
 
@@ -315,11 +369,19 @@ def test_geometry_losses_reject_bad_input(moved_room):
     depth, view_depth, R, t = moved_room
     key, valid = jax.random.PRNGKey(0), jnp.ones((H, W), bool)
     with pytest.raises(ValueError, match="view_depth"):
-        losses.chamfer_loss(key, depth, view_depth[:-1], valid, R, t)
+        losses.chamfer_normal_loss(key, depth, view_depth[:-1], valid[:-1], R, t)
     with pytest.raises(TypeError, match="view_valid"):
-        losses.chamfer_loss(key, depth, view_depth, valid.astype(jnp.float32), R, t)
+        losses.chamfer_normal_loss(key, depth, view_depth, valid.astype(jnp.float32), R, t)
+    with pytest.raises(ValueError, match="view_valid"):
+        losses.chamfer_normal_loss(key, depth, view_depth, valid[:-1], R, t)
     with pytest.raises(ValueError, match="rotation"):
-        losses.normal_loss(key, depth, view_depth, valid, jnp.eye(4), t)
+        losses.chamfer_normal_loss(key, depth, view_depth, valid, jnp.eye(4), t)
+    with pytest.raises(ValueError, match="translation"):
+        losses.chamfer_normal_loss(key, depth, view_depth, valid, R, t[:2])
+    with pytest.raises(ValueError, match="depth"):
+        losses.chamfer_normal_loss(key, depth[None], view_depth, valid, R, t)
+    with pytest.raises(TypeError, match="valid"):
+        losses.chamfer_normal_loss(key, depth, view_depth, valid, R, t, valid=depth)
 
 
 # ------------------------------------------------------------------------------- stretch
@@ -327,7 +389,8 @@ def test_geometry_losses_reject_bad_input(moved_room):
 
 @pytest.fixture(scope="module")
 def targets_fn():
-    return jax.jit(losses.stretch_targets, static_argnums=2, static_argnames="log_thresholds")
+    # SceneSizeRule is a frozen dataclass: static; a precomputed SceneSize is a pytree of arrays.
+    return jax.jit(losses.stretch_targets, static_argnums=2, static_argnames="rule")
 
 
 def reference_room(image):
@@ -362,24 +425,26 @@ def test_stretch_loss_is_zero_inside_the_thresholds(targets_fn):
     assert float(value) == 0.0 and float(jnp.abs(grad).max()) == 0.0
 
 
-def test_stretch_targets_compose_stretch_reference_unstretch(targets_fn):
-    # An image-dependent reference network: the target is S^{1/k}(F_ref(S^k(I))), in that order.
+@pytest.mark.parametrize("sigma", [0.8, 0.7])
+def test_stretch_targets_compose_stretch_reference_unstretch(targets_fn, sigma):
+    # An image-dependent reference network: the target is S^{1/k}(F_ref(S^k(I))), in that order,
+    # with k ∈ {σ, σ²} for this large scene (σ from the rule).
     image = smooth_image()
     depth = jnp.full((H, W), 3.0)
     ref = lambda im: 1.0 + im[..., 0] * im[..., 1]
-    targets, _, _ = targets_fn(depth, image, ref)
-    for target, k in zip(targets, (0.8, 0.64)):
+    targets, _, _ = targets_fn(depth, image, ref, rule=stretch.SceneSizeRule(sigma=sigma))
+    for target, k in zip(targets, (sigma, sigma**2)):
         expected = stretch.stretch_depth(ref(stretch.stretch_image(image, k)), 1.0 / k)
         np.testing.assert_allclose(target, expected, rtol=1e-5)
 
 
-def test_stretch_log_thresholds_and_per_sample_selection():
+def test_stretch_log_thresholds_and_per_sample_selection(targets_fn):
     image = smooth_image()
     # mean 1.05: inside [1, 2.5] but mean log = 0.049 < 0.1 -> active only with log thresholds.
     depth = jnp.full((H, W), 1.05)
-    plain = jax.jit(losses.stretch_targets, static_argnums=2, static_argnames="log_thresholds")
-    assert float(plain(depth, image, reference_room)[2]) == 0.0
-    assert float(plain(depth, image, reference_room, log_thresholds=True)[2]) == 1.0
+    log_rule = stretch.SceneSizeRule(low=0.1, high=0.9, log_depth=True)
+    assert float(targets_fn(depth, image, reference_room)[2]) == 0.0
+    assert float(targets_fn(depth, image, reference_room, rule=log_rule)[2]) == 1.0
     # vmapped: each sample selects its own ks in-graph.
     depths = jnp.stack([jnp.full((H, W), 0.5), jnp.full((H, W), 1.5), jnp.full((H, W), 4.0)])
     images = jnp.stack([image] * 3)
@@ -387,7 +452,89 @@ def test_stretch_log_thresholds_and_per_sample_selection():
     targets, valid, active = batched(depths, images)
     np.testing.assert_array_equal(active, [1.0, 0.0, 1.0])
     for i in (0, 2):
-        np.testing.assert_allclose(targets[i], plain(depths[i], image, reference_room)[0], rtol=1e-5)
+        np.testing.assert_allclose(targets[i], targets_fn(depths[i], image, reference_room)[0], rtol=1e-5)
+
+
+def _size(depth, rule):
+    small, large = jax.jit(stretch.scene_size, static_argnums=1)(jnp.asarray(depth, jnp.float32), rule)
+    return bool(small), bool(large)
+
+
+def test_scene_size_by_hand():
+    plain = stretch.SceneSizeRule()  # mean range: small below 1 m, large above 2.5 m
+    log = stretch.SceneSizeRule(low=0.1, high=0.9, log_depth=True)  # mean log range
+    full = lambda v: np.full((H, W), v)
+    # Constant maps: mean range = the value, mean log range = its log.
+    assert _size(full(0.5), plain) == (True, False)
+    assert _size(full(3.0), plain) == (False, True)
+    assert _size(full(2.0), plain) == (False, False)
+    assert _size(full(1.0), plain) == (False, False) and _size(full(2.5), plain) == (False, False)  # strict
+    assert _size(full(1.0), log) == (True, False)  # log 1 = 0 < 0.1 (while 1 m is not < 1 m above)
+    assert _size(full(3.0), log) == (False, True)  # log 3 = 1.10 > 0.9
+    assert _size(full(2.0), log) == (False, False)  # log 2 = 0.69
+    # Half 0.25 m, half 3.5 m: mean range 1.875 (neither); mean log (−1.386 + 1.253) / 2 = −0.07
+    # (small) — the mean of the logs, not the log of the mean (0.63, neither).
+    halves = np.where(np.arange(W) < W // 2, 0.25, 3.5)[None].repeat(H, 0)
+    assert _size(halves, plain) == (False, False) and _size(halves, log) == (True, False)
+    # Invalid (zero) pixels are ignored: 1.8 m on valid pixels is neither (with the zeros the
+    # mean would be 0.9: small); 3 m stays large in log (a zero would give log 0 = −inf).
+    holes = np.arange(H * W).reshape(H, W) % 2 == 0
+    assert _size(np.where(holes, 0.0, 1.8), plain) == (False, False)
+    assert _size(np.where(holes, 0.0, 3.0), plain) == (False, True)
+    assert _size(np.where(holes, 0.0, 3.0), log) == (False, True)
+    # Per sample under vmap.
+    maps = jnp.asarray(np.stack([full(0.5), full(2.0), full(3.0)]), jnp.float32)
+    small, large = jax.vmap(lambda d: stretch.scene_size(d, plain))(maps)
+    np.testing.assert_array_equal(small, [True, False, False])
+    np.testing.assert_array_equal(large, [False, False, True])
+    with pytest.raises(ValueError, match=r"\(H, W\)"):
+        stretch.scene_size(jnp.ones((2, H, W)), plain)
+
+
+def test_stretch_targets_take_a_precomputed_scene_size(targets_fn):
+    image = smooth_image()
+    ref = lambda im: 1.0 + im[..., 0] * im[..., 1]
+    rule = stretch.SceneSizeRule()
+    for depth in (jnp.full((H, W), 3.0), jnp.full((H, W), 0.6), jnp.full((H, W), 1.8)):
+        default = targets_fn(depth, image, ref)
+        given = targets_fn(depth, image, ref, size=stretch.scene_size(depth, rule))
+        for a, b in zip(default, given):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # The size given is the one used (not recomputed): a mid-sized scene told it is large gets
+    # the large-scene targets k ∈ {σ, σ²}.
+    depth = jnp.full((H, W), 1.8)
+    forced = stretch.SceneSize(jnp.bool_(False), jnp.bool_(True))
+    targets, valid, active = targets_fn(depth, image, ref, size=forced)
+    assert float(active) == 1.0 and bool(valid.all())
+    for target, k in zip(targets, (0.8, 0.64)):
+        np.testing.assert_allclose(target, stretch.stretch_depth(ref(stretch.stretch_image(image, k)), 1.0 / k),
+                                   rtol=1e-5)
+    loss = jax.jit(losses.stretch_loss, static_argnums=2)(depth, image, ref, size=forced)
+    np.testing.assert_allclose(float(loss), np.mean([np_rmse(depth, t) for t in np.asarray(targets)]), rtol=1e-5)
+    assert float(jax.jit(losses.stretch_loss, static_argnums=2)(depth, image, ref)) == 0.0
+
+
+def test_scene_size_rule_validation():
+    rule = stretch.SceneSizeRule()
+    assert (rule.low, rule.high, rule.sigma, rule.log_depth) == (1.0, 2.5, 0.8, False)
+    assert hash(rule) == hash(stretch.SceneSizeRule()) and rule == stretch.SceneSizeRule()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        rule.sigma = 0.5
+    for low, high in ((2.5, 2.5), (3.0, 1.0)):
+        with pytest.raises(ValueError, match="low < high"):
+            stretch.SceneSizeRule(low=low, high=high)
+    for sigma in (0.0, 1.0, 1.25, -0.5):
+        with pytest.raises(ValueError, match=r"sigma must lie in \(0, 1\)"):
+            stretch.SceneSizeRule(sigma=sigma)
+    for bad in (dict(low=float("nan")), dict(high=float("nan")), dict(sigma=float("nan"))):
+        with pytest.raises(ValueError, match="must not be NaN"):
+            stretch.SceneSizeRule(**bad)
+    for bad in (dict(high="2.5"), dict(sigma=None), dict(low=True)):
+        with pytest.raises(TypeError, match="must be a number"):
+            stretch.SceneSizeRule(**bad)
+    with pytest.raises(TypeError, match="log_depth must be True or False"):
+        stretch.SceneSizeRule(log_depth="yes")
+    assert stretch.SceneSizeRule(low=-1, high=0).low == -1  # log thresholds may be negative
 
 
 # ------------------------------------------------------------------ consistency baselines

@@ -1,5 +1,6 @@
 """Conventions of ``pcal_jax.losses`` (dm_pix-style API test) and a jit/vmap/grad run of every loss."""
 
+import dataclasses
 import inspect
 import re
 
@@ -11,19 +12,53 @@ import pytest
 
 from pcal_jax import losses, sphere, warp
 
-PUBLIC = sorted(losses.__all__)
-RANDOM = {"chamfer_loss", "normal_loss", "chamfer_normal_loss", "chamfer_normal_loss_views", "mask_loss",
-          "drop_patches"}
+# The public classes: the options of a loss (a frozen dataclass) and its result (a NamedTuple).
+CLASSES = {"ChamferNormalOptions", "ChamferNormal"}
+PUBLIC = sorted(set(losses.__all__) - CLASSES)  # the functions
+RANDOM = {"chamfer_normal_loss", "mask_loss", "drop_patches"}
 RNG_NAMES = re.compile(r"^(rng|prng|seed|random|prng_key|rng_key|.*_key|key_.*)$")
 
 
-def test_all_lists_exactly_the_public_functions():
-    defined = {
-        name
-        for name, obj in vars(losses).items()
-        if inspect.isfunction(obj) and obj.__module__ == losses.__name__ and not name.startswith("_")
-    }
-    assert defined == set(losses.__all__)
+def _ours(obj):
+    """Defined in the losses package (its modules), not imported into it from elsewhere."""
+    return getattr(obj, "__module__", "").startswith(losses.__name__ + ".")
+
+
+def test_all_lists_exactly_the_public_functions_and_classes():
+    exported = {name for name, obj in vars(losses).items()
+                if not name.startswith("_") and (inspect.isfunction(obj) or inspect.isclass(obj)) and _ours(obj)}
+    assert exported == set(losses.__all__)
+    assert len(losses.__all__) == len(set(losses.__all__))
+    assert {name for name in losses.__all__ if inspect.isclass(getattr(losses, name))} == CLASSES
+    assert all(inspect.isfunction(getattr(losses, name)) for name in PUBLIC)
+    # Nothing a submodule defines as public is left out of the package's list, except the
+    # shared input checks and reductions of ``losses.common``.
+    helpers = {"check_depth", "check_image", "check_mask", "check_pose", "depth_of", "predict_depths", "masked_mean"}
+    for module in (losses.common, losses.stretch, losses.chamfer, losses.consistency, losses.domain):
+        public = {name for name, obj in vars(module).items() if not name.startswith("_")
+                  and (inspect.isfunction(obj) or inspect.isclass(obj)) and obj.__module__ == module.__name__}
+        assert public - helpers <= set(losses.__all__), (module.__name__, public - helpers - set(losses.__all__))
+
+
+def test_the_options_are_a_frozen_hashable_dataclass_with_documented_defaults():
+    cls = losses.ChamferNormalOptions
+    assert dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen
+    default = cls()
+    assert hash(default) == hash(cls()) and default == cls()  # a jit static argument
+    doc = inspect.getdoc(cls)
+    for field in dataclasses.fields(cls):
+        assert field.default is not dataclasses.MISSING, f"{field.name} needs a default"
+        assert re.search(rf"^{field.name}:", doc, re.M), f"ChamferNormalOptions.{field.name} undocumented"
+    # The loss takes them as one keyword-only argument, the class instance as its default.
+    param = inspect.signature(losses.chamfer_normal_loss).parameters["options"]
+    assert param.kind is inspect.Parameter.KEYWORD_ONLY and param.default == default
+
+
+def test_the_result_is_a_named_tuple_of_the_two_terms():
+    cls = losses.ChamferNormal
+    assert issubclass(cls, tuple) and cls._fields == ("chamfer", "normal")
+    assert inspect.getdoc(cls)
+    assert inspect.signature(losses.chamfer_normal_loss).return_annotation in (cls, "ChamferNormal")
 
 
 @pytest.mark.parametrize("name", PUBLIC)
@@ -73,7 +108,7 @@ def net(params, image):
 
 
 PARAMS = {"w": jnp.array([0.6, -0.4, 0.3]), "b": jnp.array(0.2), "c": jnp.array(0.5), "f": jnp.ones((3, 2)) * 0.3}
-GEOMETRY = dict(num_points=128, num_neighbors=8)
+GEOMETRY = losses.ChamferNormalOptions(num_points=128, num_neighbors=8)
 
 
 def geometry_inputs(p, s):
@@ -87,14 +122,12 @@ CASES = {
     "gt_loss": lambda p, s, k: losses.gt_loss(net(p, s["image"])[0], s["gt"]),
     "stretch_loss": lambda p, s, k: losses.stretch_loss(
         net(p, s["image"])[0] * s["scale"], s["image"], lambda im: net(PARAMS, im)[0]),
-    "chamfer_loss": lambda p, s, k: losses.chamfer_loss(k, *geometry_inputs(p, s), num_points=128),
-    "normal_loss": lambda p, s, k: losses.normal_loss(k, *geometry_inputs(p, s), **GEOMETRY),
-    "chamfer_normal_loss": lambda p, s, k: sum(losses.chamfer_normal_loss(k, *geometry_inputs(p, s), **GEOMETRY)),
-    # Two views of the sample: the view itself and the same view mirrored in yaw.
-    "chamfer_normal_loss_views": lambda p, s, k: sum(jnp.sum(v) for v in losses.chamfer_normal_loss_views(
+    "chamfer_normal_loss": lambda p, s, k: sum(losses.chamfer_normal_loss(k, *geometry_inputs(p, s), options=GEOMETRY)),
+    # N = 2 views of the sample at once: the view itself and the same view mirrored in yaw.
+    "chamfer_normal_loss/views": lambda p, s, k: sum(jnp.sum(v) for v in losses.chamfer_normal_loss(
         k, net(p, s["image"])[0], jnp.stack([net(p, s["view_image"])[0], net(p, s["view_image"][:, ::-1])[0]]),
         jnp.stack([s["view_valid"], s["view_valid"][:, ::-1]]), jnp.stack([s["rotation"], s["rotation"].T]),
-        jnp.stack([s["translation"], -s["translation"]]), **GEOMETRY)),
+        jnp.stack([s["translation"], -s["translation"]]), options=GEOMETRY)),
     "flip_loss": lambda p, s, k: losses.flip_loss(net(p, s["image"])[0], s["image"], lambda im: net(p, im)),
     "mask_loss": lambda p, s, k: losses.mask_loss(k, net(p, s["image"])[0], s["image"], lambda im: net(p, im)[0]),
     "photometric_loss": lambda p, s, k: losses.photometric_loss(
@@ -108,8 +141,12 @@ CASES = {
     "feature_consistency_loss": lambda p, s, k: losses.feature_consistency_loss(
         net(p, s["image"])[1], s["image"], s["source_image"], s["gt"], lambda im: net(p, im)),
 }
-# Exercised through stretch_loss / mask_loss; view_scale_ratio has no gradient by design.
-NOT_A_LOSS = {"stretch_targets", "drop_patches", "view_scale_ratio"}
+# Exercised through stretch_loss / mask_loss. Case names are "function" or "function/variant".
+NOT_A_LOSS = {"stretch_targets", "drop_patches"}
+
+
+def _function(case_name):
+    return case_name.split("/")[0]
 
 
 def make_batch(seed):
@@ -134,7 +171,8 @@ def make_batch(seed):
 
 
 def test_every_loss_has_a_case():
-    assert set(CASES) | NOT_A_LOSS == set(losses.__all__)
+    assert {_function(name) for name in CASES} | NOT_A_LOSS | CLASSES == set(losses.__all__)
+    assert not NOT_A_LOSS & {_function(name) for name in CASES}
 
 
 @pytest.fixture(scope="module")
@@ -165,4 +203,4 @@ def test_loss_is_finite_under_jit_vmap_and_grad_without_retracing(name, batches)
         assert max(float(jnp.abs(g).max()) for g in leaves) > 0, "no gradient reaches the network"
     # The key matters for the random losses, and only for them.
     third = run(PARAMS, batches[0], keys_b)
-    assert (float(first[0]) != float(third[0])) == (name in RANDOM)
+    assert (float(first[0]) != float(third[0])) == (_function(name) in RANDOM)

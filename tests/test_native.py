@@ -5,6 +5,8 @@ on points, fewer valid points than k) run for both searches in
 ``tests/test_bench.py::test_grid_knn_equals_numpy_brute_force``; here the native search is
 checked on the clouds the losses search (views of a rendered room), under vmap, jit and
 grad, for retracing, for which platforms get it, and for the fallback when it cannot be built.
+``knn.knn`` runs it for ``backend="grid"`` (and for "auto" from ``knn.GRID_MIN_POINTS`` grid
+points), so the small grids here name the backend.
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from experiments import bench
-from pcal_jax import losses, native, pointcloud, sphere, warp
+from experiments.bench.inputs import rendered_batch
+from pcal_jax import knn, losses, native, pointcloud, sphere, warp
 
 H, W, K = 32, 64, 15
 
@@ -38,10 +40,9 @@ def test_the_kernel_builds_where_a_compiler_exists():
 needs_native = pytest.mark.skipif(not native.available(), reason="native kernels not built here")
 
 
-@pytest.fixture(scope="module")
-def views():
+def _make_views(height, width):
     """Queries of one rendered panorama moved into 4 synthetic views, and the views' clouds."""
-    images, depths = bench.rendered_batch(1, H, W, seed=7)
+    images, depths = rendered_batch(1, height, width, seed=7)
     image, depth = jnp.asarray(images[0]), jnp.asarray(depths[0])
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     poses = [warp.sample_relative_pose(k, max_translation=0.75) for k in keys]
@@ -57,8 +58,21 @@ def views():
                 translation=translation, queries=queries, clouds=clouds, ok=ok)
 
 
+@pytest.fixture(scope="module")
+def views():
+    return _make_views(H, W)
+
+
+@pytest.fixture(scope="module")
+def large_views():
+    """Views of a 64 × 128 panorama: N = 8192 >= knn.GRID_MIN_POINTS, so the losses' "auto"
+    search is the grid one (at 32 × 64 it is brute force and the kernel is never called)."""
+    assert 64 * 128 >= knn.GRID_MIN_POINTS > H * W
+    return _make_views(64, 128)
+
+
 def _search(q, r, v):
-    return jax.vmap(lambda a, b, c: pointcloud.knn(a, b, K, ref_valid=c, chunk=64, ref_grid=(H, W)))(q, r, v)
+    return jax.vmap(lambda a, b, c: knn.knn(a, b, K, ref_valid=c, chunk=64, ref_grid=(H, W), backend="grid"))(q, r, v)
 
 
 @needs_native
@@ -80,17 +94,24 @@ def test_native_search_is_the_xla_search_and_the_brute_force_one(views):
 
 
 @needs_native
-def test_losses_and_gradients_are_those_of_the_xla_search(views):
+def test_losses_and_gradients_are_those_of_the_xla_search(large_views):
+    views = large_views
+    options = losses.ChamferNormalOptions(num_points=256, chunk=64)
+
     def loss(depth, view_depth):
-        cham, normal = losses.chamfer_normal_loss_views(
+        cham, normal = losses.chamfer_normal_loss(
             jax.random.PRNGKey(3), depth, view_depth, views["view_valid"], views["rotation"], views["translation"],
-            num_points=256, chunk=64)
+            options=options)
         return jnp.sum(cham + normal)
 
-    value, grads = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))(views["depth"], views["view_depth"])
+    args = (views["depth"], views["view_depth"])
+    native_fn = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
+    assert "pcal_grid_knn" in native_fn.lower(*args).as_text()  # the loss really runs the kernel
+    value, grads = native_fn(*args)
     with native.disabled():
         xla = jax.jit(jax.value_and_grad(lambda *a: loss(*a), argnums=(0, 1)))
-        value_x, grads_x = xla(views["depth"], views["view_depth"])
+        assert "pcal_grid_knn" not in xla.lower(*args).as_text()
+        value_x, grads_x = xla(*args)
     np.testing.assert_allclose(value, value_x, rtol=1e-6)
     for a, b in zip(grads, grads_x):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-8)
@@ -111,7 +132,7 @@ def test_the_search_compiles_once_for_new_values(views):
 
 def test_more_neighbours_than_the_kernel_keeps_use_the_xla_search():
     r = jnp.asarray(np.random.default_rng(1).normal(size=(8 * 16, 3)), jnp.float32)
-    fn = jax.jit(lambda q, r: pointcloud.knn(q, r, native.MAX_K + 1, ref_grid=(8, 16)))
+    fn = jax.jit(lambda q, r: knn.knn(q, r, native.MAX_K + 1, ref_grid=(8, 16), backend="grid"))
     assert "pcal_grid_knn" not in fn.lower(r[:4], r).as_text()
     sq, _ = fn(r[:4], r)
     full = ((np.asarray(r[:4], np.float64)[:, None] - np.asarray(r, np.float64)[None]) ** 2).sum(-1)
@@ -120,7 +141,7 @@ def test_more_neighbours_than_the_kernel_keeps_use_the_xla_search():
 
 def test_only_cpu_programs_call_the_kernel():
     q, r, v = jnp.zeros((20, 3)), jnp.ones((16 * 32, 3)), jnp.ones((16 * 32,), bool)
-    fn = jax.jit(lambda q, r, v: pointcloud.knn(q, r, 5, ref_valid=v, ref_grid=(16, 32)))
+    fn = jax.jit(lambda q, r, v: knn.knn(q, r, 5, ref_valid=v, ref_grid=(16, 32), backend="grid"))
     gpu = jax.export.export(fn, platforms=("cuda",))(q, r, v)
     assert "pcal_grid_knn" not in gpu.mlir_module()  # other platforms get the XLA-ops search
     assert ("pcal_grid_knn" in fn.lower(q, r, v).as_text()) == native.enabled()
@@ -130,13 +151,13 @@ def test_a_failed_build_falls_back_to_the_xla_search(tmp_path):
     # A compiler that fails: available() is False with a warning, and the search still works.
     code = (
         "import warnings, numpy as np, jax.numpy as jnp\n"
-        "from pcal_jax import native, pointcloud\n"
+        "from pcal_jax import knn, native\n"
         "with warnings.catch_warnings(record=True) as caught:\n"
         "    warnings.simplefilter('always')\n"
         "    ok = native.available()\n"
         "assert not ok and any('XLA kNN search' in str(w.message) for w in caught), caught\n"
         "r = jnp.asarray(np.random.default_rng(0).normal(size=(8 * 16, 3)), jnp.float32)\n"
-        "sq, idx = pointcloud.knn(r[:5], r, 3, ref_grid=(8, 16))\n"
+        "sq, idx = knn.knn(r[:5], r, 3, ref_grid=(8, 16), backend='grid')\n"
         "assert (np.asarray(idx)[:, 0] == np.arange(5)).all() and (np.asarray(sq)[:, 0] == 0).all()\n"
         "print('fallback ok')\n"
     )

@@ -1,4 +1,4 @@
-"""Point-cloud ops against NumPy brute force and analytic surfaces (planes, spheres)."""
+"""Point-cloud ops and the kNN search against NumPy brute force and analytic surfaces (planes, spheres)."""
 
 import chex
 import jax
@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
-from pcal_jax import pointcloud
+import analytic
+from pcal_jax import knn, native, pointcloud
 
 
 def brute_force_sq(query, ref):
@@ -30,7 +31,7 @@ def clouds():
 
 @pytest.fixture(scope="module")
 def knn_jit():
-    return jax.jit(pointcloud.knn, static_argnums=2, static_argnames="chunk")
+    return jax.jit(knn.knn, static_argnums=2, static_argnames=("chunk", "backend"))
 
 
 @pytest.mark.parametrize("chunk", [16, 1024])  # 16: padded, sequential chunks; 1024: one block
@@ -54,7 +55,7 @@ def test_chunked_equals_unchunked_with_gradients(clouds):
     query, ref, ref_valid = clouds
 
     def total(query, ref, chunk):
-        sq, _ = pointcloud.knn(query, ref, 4, ref_valid=ref_valid, chunk=chunk)
+        sq, _ = knn.knn(query, ref, 4, ref_valid=ref_valid, chunk=chunk)
         return jnp.sum(sq)
 
     grad = jax.jit(jax.value_and_grad(total, argnums=(0, 1)), static_argnums=2)
@@ -77,11 +78,127 @@ def test_knn_with_fewer_valid_references_than_k(knn_jit):
 
 def test_knn_rejects_bad_input():
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
-        pointcloud.knn(jnp.zeros((4, 2)), jnp.zeros((5, 3)), 1)
+        knn.knn(jnp.zeros((4, 2)), jnp.zeros((5, 3)), 1)
     with pytest.raises(ValueError, match="k must be"):
-        pointcloud.knn(jnp.zeros((4, 3)), jnp.zeros((5, 3)), 6)
+        knn.knn(jnp.zeros((4, 3)), jnp.zeros((5, 3)), 6)
     with pytest.raises(TypeError, match="boolean"):
-        pointcloud.knn(jnp.zeros((4, 3)), jnp.zeros((5, 3)), 1, ref_valid=jnp.ones(5))
+        knn.knn(jnp.zeros((4, 3)), jnp.zeros((5, 3)), 1, ref_valid=jnp.ones(5))
+    with pytest.raises(ValueError, match="ref_grid"):
+        knn.knn(jnp.zeros((4, 3)), jnp.zeros((8 * 16, 3)), 1, ref_grid=(8, 15))  # 120 pixels, 128 points
+
+
+# ------------------------------------------------------------------ kNN backends
+
+
+def test_knn_backends_are_the_documented_ones():
+    assert set(knn.BACKENDS) == {"auto", "brute", "grid", "grid_xla"}
+
+
+@pytest.mark.parametrize("backend", ["brute", "grid", "grid_xla", "auto"])
+def test_knn_rejects_an_unknown_backend_and_a_grid_search_without_a_grid(backend):
+    q, r = jnp.zeros((4, 3)), jnp.ones((8 * 16, 3))
+    with pytest.raises(ValueError, match=r"unknown kNN backend 'kd_tree'.*brute.*grid_xla"):
+        knn.knn(q, r, 2, ref_grid=(8, 16), backend="kd_tree")
+    if backend.startswith("grid"):
+        with pytest.raises(ValueError, match=rf"backend '{backend}' needs ref_grid"):
+            knn.knn(q, r, 2, backend=backend)
+    else:  # brute force and "auto" need no layout
+        sq, _ = knn.knn(q, r, 2, backend=backend)
+        np.testing.assert_allclose(np.asarray(sq), 3.0)
+
+
+@pytest.fixture(scope="module")
+def panorama_cloud():
+    """A 32×64 panorama's cloud (an analytic box room, row major) with invalid pixels — a
+    masked-out block (empty tiles) and scattered holes — and queries around it: the room
+    seen from a moved camera, far outliers, and queries sitting on valid reference points."""
+    height, width = 32, 64
+    rays = analytic.rays(height, width)
+    lo, hi = np.array([-2.5, -2.0, -1.4]), np.array([3.0, 2.5, 1.3])
+    depth = analytic.box_range(rays, np.zeros(3), lo, hi)
+    ref = (rays * depth[..., None]).reshape(-1, 3)
+    rng = np.random.default_rng(4)
+    ok = rng.random((height, width)) > 0.1
+    ok[:12, 20:40] = False  # whole tiles without a valid point
+    ok = ok.reshape(-1)
+    moved = (rays * analytic.box_range(rays, np.array([0.4, -0.3, 0.2]), lo, hi)[..., None]).reshape(-1, 3)
+    query = np.concatenate([
+        moved[rng.choice(moved.shape[0], 200, replace=False)] + np.array([0.4, -0.3, 0.2]),
+        rng.normal(scale=20.0, size=(10, 3)),  # far outside the room
+        ref[np.flatnonzero(ok)[:10]],  # on reference points
+    ])
+    return (jnp.asarray(query, jnp.float32), jnp.asarray(ref, jnp.float32), jnp.asarray(ok), (height, width))
+
+
+@pytest.mark.parametrize("backend", ["brute", "grid", "grid_xla", "auto"])
+@pytest.mark.parametrize("chunk", [64, 1024])  # 64: padded sequential blocks; 1024: one block
+def test_every_backend_returns_the_numpy_brute_force_neighbours_on_a_panorama(panorama_cloud, backend, chunk):
+    query, ref, ok, grid = panorama_cloud
+    k = 7
+    sq, idx = jax.jit(lambda q, r, v: knn.knn(q, r, k, ref_valid=v, chunk=chunk, ref_grid=grid, backend=backend))(
+        query, ref, ok)
+    full = brute_force_sq(query, ref)
+    full[:, ~np.asarray(ok)] = np.inf
+    want = np.sort(full, axis=1)[:, :k]
+    np.testing.assert_allclose(np.asarray(sq), want, rtol=1e-5, atol=1e-6)
+    idx = np.asarray(idx)
+    assert np.asarray(ok)[idx].all(), "an invalid reference was returned"
+    # The indices name points at exactly those distances (ties may swap), nearest first.
+    np.testing.assert_allclose(np.take_along_axis(full, idx, axis=1), want, rtol=1e-5, atol=1e-6)
+    assert (np.asarray(sq)[-10:, 0] == 0).all()
+
+
+def test_grid_backends_with_fewer_valid_references_than_k():
+    # Three valid points in an 8 × 16 grid: the other slots are inf / -1 for every backend.
+    ref = jnp.asarray(np.random.default_rng(2).normal(size=(8 * 16, 3)), jnp.float32)
+    ok = jnp.zeros(8 * 16, bool).at[jnp.array([3, 70, 127])].set(True)
+    for backend in ("brute", "grid", "grid_xla"):
+        sq, idx = knn.knn(ref[:5], ref, 5, ref_valid=ok, ref_grid=(8, 16), backend=backend)
+        assert np.isfinite(np.asarray(sq)[:, :3]).all() and np.isinf(np.asarray(sq)[:, 3:]).all(), backend
+        assert (np.asarray(idx)[:, 3:] == -1).all() and set(np.asarray(idx)[:, :3].ravel()) == {3, 70, 127}
+
+
+def test_auto_backend_picks_the_grid_search_only_from_grid_min_points(monkeypatch):
+    # Spies on the two searches record which one knn() calls: "auto" must pick the grid search
+    # exactly when a grid is given and N >= GRID_MIN_POINTS, brute force otherwise.
+    width = 64
+    assert knn.GRID_MIN_POINTS % width == 0
+    rows = knn.GRID_MIN_POINTS // width
+    calls = []
+    real_grid, real_brute = knn._select_neighbours_grid, knn._select_neighbours
+    monkeypatch.setattr(knn, "_select_neighbours_grid", lambda *a: (calls.append("grid"), real_grid(*a))[1])
+    monkeypatch.setattr(knn, "_select_neighbours", lambda *a: (calls.append("brute"), real_brute(*a))[1])
+    cases = [
+        ((rows, width), True, "auto", "grid"),  # exactly GRID_MIN_POINTS
+        ((rows + 1, width), True, "auto", "grid"),
+        ((rows - 1, width), True, "auto", "brute"),  # one row short
+        ((rows, width), False, "auto", "brute"),  # no layout: no grid search
+        ((rows, width), True, "brute", "brute"),  # an explicit backend overrides the rule
+        ((2, 8), True, "grid", "grid"),
+    ]
+    for (height, w), with_grid, backend, want in cases:
+        calls.clear()
+        q, r = jnp.zeros((8, 3)), jnp.zeros((height * w, 3))
+        grid = (height, w) if with_grid else None
+        jax.eval_shape(lambda q, r: knn.knn(q, r, 4, ref_grid=grid, backend=backend), q, r)
+        assert calls == [want], ((height, w), with_grid, backend, calls)
+
+
+@pytest.mark.skipif(not native.available(), reason="native kernels not built here")
+def test_auto_backend_lowers_to_the_native_kernel_only_from_grid_min_points():
+    # The same rule seen in the compiled program: the native custom call appears at N = GRID_MIN_POINTS,
+    # not one row below it, and not without a grid.
+    width = 64
+    rows = knn.GRID_MIN_POINTS // width
+    q = jnp.zeros((8, 3))
+
+    def lowered(height, grid=True):
+        fn = jax.jit(lambda q, r: knn.knn(q, r, 4, ref_grid=(height, width) if grid else None))
+        return fn.lower(q, jnp.zeros((height * width, 3))).as_text()
+
+    assert "pcal_grid_knn" in lowered(rows)
+    assert "pcal_grid_knn" not in lowered(rows - 1)
+    assert "pcal_grid_knn" not in lowered(rows, grid=False)
 
 
 def numpy_chamfer(x, y, x_valid, y_valid, max_sq):

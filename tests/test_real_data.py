@@ -21,7 +21,7 @@ from scipy.spatial.transform import Rotation
 
 from pcal_jax import sphere
 from pcal_jax.data import make_scene, render_panorama, sample_camera_positions
-from pcal_jax.data import real
+from pcal_jax.data import real, real_common
 from pcal_jax.data.real import RealDataError, load_real_dataset
 
 H, W = 32, 64  # working resolution
@@ -347,7 +347,7 @@ def test_cache_is_used_keyed_by_resolution_and_rebuilt_when_corrupt(world, stanf
         raise AssertionError(f"parsed {path} although every frame is cached")
 
     with monkeypatch.context() as m:
-        m.setattr(real, "read_point_cloud", no_parsing)
+        m.setattr(real_common, "read_point_cloud", no_parsing)
         again = load_real_dataset("stanford", world["data"], height=H, width=W, progress=False,
                                   cache_dir=world["cache"])
     for name in ("target", "large", "small"):

@@ -136,7 +136,7 @@ def test_scale_gap_recovers_a_known_global_scale():
     from pcal_jax import adapt
 
     model = SimpleNamespace(apply=lambda variables, x, train: x[..., 0] * 10.0 * variables["params"]["scale"])
-    runner = SimpleNamespace(variables={"params": {"scale": np.float32(0.5)}, "batch_stats": {}},
+    runner = SimpleNamespace(variables={"params": {"scale": np.float32(0.5)}, "batch_stats": {}}, model=model,
                              predict=adapt.make_predict(model))
     gap = diagnose.scale_gap(runner, SimpleNamespace(images=images, depths=depths))
     valid = depths > 0
@@ -152,13 +152,43 @@ def test_view_bias_is_one_for_a_network_that_reads_true_depth_off_rotated_views(
     import analytic
     from experiments import diagnose
     from pcal_jax import adapt
+    from pcal_jax.config import AdaptConfig
+    from pcal_jax.views import ViewConfig
 
     depth = np.stack([analytic.render_box_room(16, 32, np.zeros(3), np.array([-2.0, -1.5, -1.2]), np.array([2.5, 2.0, 1.3]))
                       for _ in range(2)]).astype(np.float32)
     images = np.repeat((depth / 10.0)[..., None], 3, axis=-1)
     model = SimpleNamespace(apply=lambda variables, x, train: x[..., 0] * 10.0)
-    runner = SimpleNamespace(variables={"params": {}, "batch_stats": {}}, predict=adapt.make_predict(model))
-    config = adapt.AdaptConfig(num_views=3, max_translation=0.0, fill_view_holes=False)
+    runner = SimpleNamespace(variables={"params": {}, "batch_stats": {}}, model=model, predict=adapt.make_predict(model))
+    config = AdaptConfig(views=ViewConfig(num_views=3, max_translation=0.0, fill_holes=False))
     bias = diagnose.view_bias(runner, SimpleNamespace(images=images, depths=depth), config)
     assert abs(bias["median_ratio"] - 1.0) < 0.01, bias
     assert bias["q25"] <= bias["median_ratio"] <= bias["q75"]
+
+
+def test_a_changed_config_on_a_finished_run_is_an_error(smoke_run):
+    # Every cell is done: the old results must not be re-reported under the new config.
+    with pytest.raises(SystemExit, match="another config"):
+        sweep.main(["--preset", "smoke", "--out", str(smoke_run), "--no-progress", "--set", "learning_rate=3e-4"])
+
+
+@pytest.mark.parametrize("assignment, message", [
+    ("learning_rate=abc", "cannot read 'abc'"),
+    ("learning_rate=-1e-2", "must be > 0"),
+    ("views.nope=1", "no field 'nope'"),
+    ("views=3", "is a group"),
+    ("mask.drop_fraction=lots", "cannot read 'lots'"),
+    ("flip.weight=1", "no hyper-parameters"),
+    ("noequals", "NAME=VALUE"),
+])
+def test_set_values_are_parsed_and_checked(assignment, message):
+    with pytest.raises(SystemExit, match=message):
+        sweep.main(["--preset", "smoke", "--dry-run", "--set", assignment])
+
+
+def test_set_reaches_nested_fields_and_method_params():
+    args = sweep.build_parser().parse_args(["--preset", "smoke", "--set", "views.num_views=5",
+                                            "--set", "geometry.scale_invariant=false", "--set", "mask.grid=2,4"])
+    config = sweep.resolve_config(args)
+    assert config.adapt.views.num_views == 5 and config.adapt.geometry.scale_invariant is False
+    assert dict(config.method_params) == {"mask.grid": (2, 4)}

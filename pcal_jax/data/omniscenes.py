@@ -9,7 +9,7 @@
       pcd/{room_type}_{room_no}.txt     x y z r g b per line (rgb 0-255)
 
 The pose (``data_utils.obtain_gt_omniscenes``): ``R = M[:, :3]``, ``t = M[:, 3]``; the
-official camera-frame points are ``(xyz − t) Rᵀ``. ``pcal_jax.data.real`` turns them into
+official camera-frame points are ``(xyz − t) Rᵀ``. ``pcal_jax.data.real_common`` turns them into
 our camera frame. The paper evaluates on the ``turtlebot`` split.
 
 Images are ordered as the official ``get_filename`` (sorted paths). Where the official
@@ -19,14 +19,16 @@ code finds the pose by replacing *every* "pano" in the path, we replace only the
 
 from __future__ import annotations
 
+import functools
 import os
 import re
 from pathlib import Path
-from typing import List, Tuple
+from typing import Dict, List, Tuple
 
 import numpy as np
 
-from pcal_jax.data.real import Frame, RealDataError
+from pcal_jax.data.real_common import Frame, RealDataError, load_frames
+from pcal_jax.data.splits import Split
 
 __all__ = ["parse_video_name", "read_omniscenes_pose", "pose_path", "cloud_path", "list_omniscenes_frames",
            "load_omniscenes"]
@@ -116,8 +118,9 @@ def list_omniscenes_frames(omniscenes_root: str | os.PathLike, *, split: str = "
     return frames
 
 
-def load_omniscenes(root: str | os.PathLike, *, height: int, width: int, split: str = "turtlebot", **kwargs):
-    """``load_real_dataset("omniscenes", root, height=..., width=..., split=split, **kwargs)``."""
-    from pcal_jax.data.real import load_real_dataset
-
-    return load_real_dataset("omniscenes", root, height=height, width=width, split=split, **kwargs)
+def load_omniscenes(root: str | os.PathLike, *, height: int, width: int, split: str = "turtlebot",
+                    **kwargs) -> Dict[str, Split]:
+    """OmniScenes' ``{split}_pano`` captures as ``{"target", "large", "small"}`` splits; ``kwargs``
+    as ``pcal_jax.data.real.load_real_dataset``, which calls this."""
+    return load_frames("omniscenes", root, functools.partial(list_omniscenes_frames, split=split), height=height,
+                       width=width, **kwargs)

@@ -30,10 +30,12 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import warnings
 from pathlib import Path
 from typing import Dict, Mapping, Tuple
 
 import numpy as np
+from tqdm.auto import tqdm
 
 from pcal_jax import io
 from pcal_jax.data.render import render_panorama, sample_camera_positions
@@ -216,8 +218,6 @@ def split_plan(config: DataConfig, split: str) -> list[Tuple[int, str, str]]:
 
 def build_split(config: DataConfig, split: str, *, progress: bool = True) -> Split:
     """Render ``split`` from scratch (no cache) -> :class:`Split`; deterministic given the config."""
-    from tqdm.auto import tqdm
-
     plan = split_plan(config, split)
     views = config.views(split)
     n = len(plan) * views
@@ -293,8 +293,6 @@ def load_split(config: DataConfig, split: str, *, cache_dir=None, progress: bool
         pass
     except (io.CorruptFileError, KeyError, ValueError, TypeError) as error:
         # Never use a damaged file: say so and rebuild it.
-        import warnings
-
         warnings.warn(f"rebuilding data cache {path.name}: {error}", RuntimeWarning, stacklevel=2)
     fresh = build_split(config, split, progress=progress)
     io.save_arrays(path, _to_arrays(fresh), metadata=expected)

@@ -11,7 +11,7 @@
 The pose (``data_utils.obtain_gt_stanford``): ``r = Rotation.from_euler("xyz", a).as_matrix()``,
 its columns reordered to ``[2, 0, 1]``, inverted, then left-multiplied by
 ``diag(−1, −1, 1)``: that is the official rotation R, and the official camera-frame
-points are ``(xyz − t) Rᵀ`` with t = ``camera_location``. ``pcal_jax.data.real`` turns
+points are ``(xyz − t) Rᵀ`` with t = ``camera_location``. ``pcal_jax.data.real_common`` turns
 them into our camera frame. The ``area_N`` folder of an image names its pose and cloud
 folders (so ``area_5a`` works too); the official code's special branch for area numbers
 ≥ 10 (an extra per-room transformation file) is not supported.
@@ -22,17 +22,19 @@ Images are ordered as the official ``get_filename``: sorted paths, then (stable)
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import re
 from pathlib import Path
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pcal_jax.data.real import Frame, RealDataError
+from pcal_jax.data.real_common import Frame, RealDataError, load_frames
+from pcal_jax.data.splits import Split
 
 __all__ = ["IMAGE_PATTERN", "parse_image_name", "stanford_rotation", "read_stanford_pose", "pose_path",
            "cloud_path", "list_stanford_frames", "load_stanford"]
@@ -155,8 +157,9 @@ def list_stanford_frames(stanford_root: str | os.PathLike, *, area: Optional[str
     return frames
 
 
-def load_stanford(root: str | os.PathLike, *, height: int, width: int, area: Optional[str] = None, **kwargs):
-    """``load_real_dataset("stanford", root, height=..., width=..., split=area, **kwargs)``."""
-    from pcal_jax.data.real import load_real_dataset
-
-    return load_real_dataset("stanford", root, height=height, width=width, split=area, **kwargs)
+def load_stanford(root: str | os.PathLike, *, height: int, width: int, area: Optional[str] = None,
+                  **kwargs) -> Dict[str, Split]:
+    """Stanford 2D-3D-S (every area, or one ``area`` folder) as ``{"target", "large", "small"}``
+    splits; ``kwargs`` as ``pcal_jax.data.real.load_real_dataset``, which calls this."""
+    return load_frames("stanford", root, functools.partial(list_stanford_frames, area=area), height=height,
+                       width=width, **kwargs)

@@ -1,7 +1,7 @@
 """Native XLA:CPU kernels, compiled on first use: the grid kNN search (``grid_knn.cc``).
 
 The search that the Chamfer/normal losses run 11 times per step of ``ours`` is, written in
-XLA ops, mostly XLA:CPU's single-threaded ``TopK`` (``BENCHMARKS.md``). ``grid_knn.cc``
+XLA ops, mostly XLA:CPU's single-threaded ``TopK`` (``docs/decisions.md``). ``grid_knn.cc``
 does the same exact search query by query as an XLA FFI custom call, ≈ 7× faster on this
 project's CPU. It is built the first time a CPU program traces it — ``$CXX`` (else ``c++``
 or ``g++``) against the FFI headers that jaxlib ships (``jax.ffi.include_dir()``) — into
@@ -9,12 +9,12 @@ or ``g++``) against the FFI headers that jaxlib ships (``jax.ffi.include_dir()``
 source, the flags and the jaxlib version, so a rebuild happens only when one of them changes.
 
 Nothing depends on it: without a compiler, when the build fails, with
-``PCAL_JAX_NATIVE=0``, inside ``disabled()``, or on a GPU/TPU, ``pointcloud.knn`` runs its
+``PCAL_JAX_NATIVE=0``, inside ``disabled()``, or on a GPU/TPU, ``knn.knn`` runs its
 XLA search (the same neighbours, ties aside; tested). A failed build is reported once as a
 warning with the compiler's message.
 
 A departure from DESIGN.md's layout, which has no compiled code: this sub-package sits under
-``pointcloud.py`` (its only user) and holds process state — whether the library was built and
+``knn.py`` (its only user) and holds process state — whether the library was built and
 registered, and the ``disabled()`` switch — the way JAX's own caches do; traced programs stay
 pure functions of their inputs.
 """
@@ -32,6 +32,11 @@ import threading
 import warnings
 from pathlib import Path
 from typing import Iterator, Optional, Tuple
+
+import jax
+import jax.numpy as jnp
+import jaxlib
+import numpy as np
 
 __all__ = ["available", "enabled", "disabled", "grid_knn", "build", "MAX_K"]
 
@@ -69,9 +74,6 @@ def build() -> Path:
     build fails. The library is written to a temporary file and renamed into place, so
     concurrent processes never load a half-written one.
     """
-    import jax
-    import jaxlib
-
     cxx = _compiler()
     if cxx is None:
         raise RuntimeError("no C++ compiler found (set $CXX, or install g++/clang++)")
@@ -103,8 +105,6 @@ def available() -> bool:
     with _lock:
         if "ok" not in _state:
             try:
-                import jax
-
                 library = ctypes.cdll.LoadLibrary(str(build()))
                 jax.ffi.register_ffi_target(_TARGET, jax.ffi.pycapsule(library.PcalGridKnn), platform="cpu")
                 _state["ok"] = True
@@ -138,17 +138,13 @@ def disabled() -> Iterator[None]:
 
 
 def grid_knn(query, ref, ref_valid, k: int, grid: Tuple[int, int], tile: Tuple[int, int],
-             margin: float) -> Tuple["jax.Array", "jax.Array"]:
-    """The native search of ``pointcloud._select_neighbours_grid``: ``(idx (Q, k) int32, found (Q, k))``.
+             margin: float) -> Tuple[jax.Array, jax.Array]:
+    """The native search of ``knn._select_neighbours_grid``: ``(idx (Q, k) int32, found (Q, k))``.
 
     ``query`` (Q, 3), ``ref`` (H·W, 3) row major, ``ref_valid`` (H·W,) bool; ``tile`` the
     tile shape, dividing ``grid``. vmap adds leading batch dimensions (every operand is
     broadcast to them). CPU only: call it under ``jax.lax.platform_dependent``.
     """
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
-
     out = (jax.ShapeDtypeStruct(query.shape[:-1] + (k,), jnp.int32),
            jax.ShapeDtypeStruct(query.shape[:-1] + (k,), jnp.bool_))
     call = jax.ffi.ffi_call(_TARGET, out, vmap_method="broadcast_all")

@@ -1,6 +1,6 @@
 // Exact k nearest valid points of a panorama's grid cloud: an XLA:CPU custom call (XLA FFI).
 //
-// The same search as pcal_jax/pointcloud.py's _select_neighbours_grid, one query at a time:
+// The same search as pcal_jax/knn.py's _select_neighbours_grid, one query at a time:
 // the H x W grid is cut into tile_h x tile_w tiles with a bounding box of their valid points
 // each; a query opens its tiles in order of the squared distance to their box (a lower bound
 // for every point inside) and keeps its k nearest points so far: first the nearest box, then

@@ -1,0 +1,87 @@
+"""Presets and the nested config: the paper preset is the official code's setting, field by field."""
+
+import dataclasses
+
+import pytest
+
+from experiments.configs import PRESETS, get_config
+from pcal_jax.config import AdaptConfig, flat_fields, override
+from pcal_jax.methods import METHODS
+
+# The official code's values (82magnolia/panoramic-depth-calibration: configs/*.ini, trainer.py,
+# train_utils.py), by our dotted field name. "all" = every pixel of the panorama.
+OFFICIAL = {
+    "learning_rate": 1e-5,                 # [Training] learning_rate
+    "weight_decay": 1e-4,                  # [Training] weight_decay
+    "batch_size": 4,                       # [Training] batch_size
+    "epochs": 1,                           # [Training] epochs
+    "views.num_views": 10,                 # N_aug (paper §3.2)
+    "views.max_translation": 0.5,          # synth_max_trans [0.5, 0.5, 0.5]
+    "views.splat_max_depth": 20.0,         # render weight exp(-2 d / 20)
+    "views.fill_holes": False,             # render() leaves holes black
+    "geometry.num_points": "all",          # knn_points over the whole cloud
+    "geometry.num_neighbors": 15,          # nn_size = 15
+    "geometry.max_sq_dist": 0.5,           # nn_dists < 0.5
+    "geometry.chunk": None,                # memory only, no official counterpart
+    "geometry.scale_invariant": False,     # metric losses
+    "scene_size.low": 0.1,                 # log_thres_low
+    "scene_size.high": 0.9,                # log_thres_high
+    "scene_size.sigma": 0.8,               # k_list = [0.64, 0.8, 1, 1.25, 1.5625]
+    "scene_size.log_depth": True,          # avg_log = log(depth).mean()
+    "remat_network": None,                 # memory only
+}
+# Where the paper preset departs, on purpose, and why (docs/decisions.md).
+PAPER_DEPARTURES = {
+    "geometry.num_points": "M = 4096 points drawn by solid angle instead of all 131 072 pixels (cost)",
+}
+
+
+def _value(config, dotted):
+    for part in dotted.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def test_official_table_names_every_field():
+    assert set(OFFICIAL) == set(flat_fields(AdaptConfig()))
+
+
+def test_paper_preset_is_the_official_setting():
+    paper = get_config("paper").adapt
+    differing = {name for name, value in OFFICIAL.items() if value is not None and _value(paper, name) != value}
+    assert differing == set(PAPER_DEPARTURES), differing
+
+
+def test_library_defaults_are_the_official_values_where_one_exists():
+    defaults = AdaptConfig()
+    for name, value in OFFICIAL.items():
+        if value in (None, "all") or name.startswith("scene_size."):
+            continue  # scene-size defaults are the paper text's (1 m / 2.5 m on mean range)
+        assert _value(defaults, name) == value, name
+
+
+def test_every_preset_builds_and_names_known_methods():
+    for name in PRESETS:
+        config = get_config(name)
+        assert set(config.methods) <= set(METHODS)
+        assert dataclasses.asdict(config)["adapt"]["views"]["num_views"] == config.adapt.views.num_views
+    with pytest.raises(KeyError, match="valid presets"):
+        get_config("huge")
+
+
+def test_override_parses_and_validates_dotted_fields():
+    config = override(AdaptConfig(), {"views.num_views": "4", "learning_rate": 3, "scene_size.log_depth": "true",
+                                      "geometry.max_sq_dist": "0.25"})
+    assert config.views.num_views == 4 and config.learning_rate == 3.0 and isinstance(config.learning_rate, float)
+    assert config.scene_size.log_depth is True and config.geometry.max_sq_dist == 0.25
+    assert AdaptConfig().views.num_views == 10  # frozen: the original is untouched
+    with pytest.raises(KeyError, match="valid: .*views.num_views"):
+        override(AdaptConfig(), {"view.num_views": 4})
+    with pytest.raises(ValueError, match="cannot read"):
+        override(AdaptConfig(), {"batch_size": "two"})
+    with pytest.raises(ValueError, match="low < high"):
+        override(AdaptConfig(), {"scene_size.low": 3.0})
+    with pytest.raises(ValueError, match="> 0"):
+        AdaptConfig(batch_size=0)
+    with pytest.raises(TypeError, match="finite"):
+        AdaptConfig(learning_rate=float("nan"))
