@@ -56,7 +56,7 @@ class AdaptConfig:
     remat_network: bool = False
 
     def __post_init__(self):
-        _check_number("AdaptConfig", "learning_rate", self.learning_rate, positive=True)
+        _check_number("AdaptConfig", "learning_rate", self.learning_rate)  # 0 freezes the network (diagnostics)
         _check_number("AdaptConfig", "weight_decay", self.weight_decay)
         _check_number("AdaptConfig", "batch_size", self.batch_size, positive=True, integer=True)
         _check_number("AdaptConfig", "epochs", self.epochs, positive=True, integer=True)

@@ -9,7 +9,7 @@ from experiments.bench import lib
 from experiments.configs import ALL_METHODS
 
 SECTIONS = ("step", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "maxpool", "ynn", "remat")
-DEFAULT_SECTIONS = ("step", "knn", "scaling", "devices")
+DEFAULT_SECTIONS = ("step", "knn")  # the blocks BENCHMARKS.md carries at the default preset
 
 
 @dataclasses.dataclass(frozen=True)
