@@ -20,6 +20,7 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from experiments.configs import ONLINE_SHIFTS
+from experiments.stats import Interval, paired_bootstrap, room_means
 from pcal_jax import io
 from pcal_jax.methods import METHODS
 from pcal_jax.metrics import METRIC_NAMES
@@ -64,9 +65,11 @@ def _best(rows: Mapping[str, Mapping[str, float]], metric: str, exclude: Sequenc
     return max(values) if metric in HIGHER_IS_BETTER else min(values)
 
 
-def _markdown_table(rows: Mapping[str, Mapping[str, float]], labels: Mapping[str, str], oracle: Sequence[str]) -> str:
-    header = "| method | " + " | ".join(METRIC_NAMES) + " |"
-    lines = [header, "|" + "---|" * (len(METRIC_NAMES) + 1)]
+def _markdown_table(rows: Mapping[str, Mapping[str, float]], labels: Mapping[str, str], oracle: Sequence[str],
+                    extra: Mapping[str, str] | None = None, extra_header: str = "") -> str:
+    """One table: a row per method, the metrics, and optionally one ``extra`` column per method."""
+    header = "| method | " + " | ".join(METRIC_NAMES) + " |" + (f" {extra_header} |" if extra is not None else "")
+    lines = [header, "|" + "---|" * (len(METRIC_NAMES) + 1 + (extra is not None))]
     best = {m: _best(rows, m, oracle) for m in METRIC_NAMES}
     for method, row in rows.items():
         cells = []
@@ -75,9 +78,72 @@ def _markdown_table(rows: Mapping[str, Mapping[str, float]], labels: Mapping[str
             if method not in oracle and best[metric] is not None and np.isclose(row[metric], best[metric]):
                 text = f"**{text}**"
             cells.append(text)
+        if extra is not None:
+            cells.append(extra.get(method, "–"))
         name = labels.get(method, method) + (" (oracle)" if method in oracle else "")
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _interval_text(interval: Interval) -> str:
+    return f"{interval.mean:+.4f} [{interval.low:+.4f}, {interval.high:+.4f}]" + (" †" if interval.significant else "")
+
+
+def comparisons(records: Sequence[Mapping]) -> Dict[tuple, dict]:
+    """Per (protocol, shift): each method's MAE difference to no_adaptation, and ours' to the best
+    other non-oracle method, as paired-bootstrap ``Interval``s over rooms (seeds averaged per room).
+
+    Returns ``{key: {"vs_none": {method: Interval}, "ours_vs_best": (method, Interval) | None}}``;
+    settings whose records carry no per-room values get empty entries.
+    """
+    groups: Dict[tuple, Dict[str, List[Mapping]]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        groups[(r["protocol"], r["shift"])][r["method"]].append(r)
+    means = _mean_over_seeds(records)
+    out: Dict[tuple, dict] = {}
+    for key, by_method in groups.items():
+        rooms = {m: room_means(rs) for m, rs in by_method.items()}
+
+        def interval(a: str, b: str) -> Interval | None:
+            common = sorted(set(rooms[a]) & set(rooms[b]))
+            if not common:
+                return None
+            return paired_bootstrap([rooms[a][r] for r in common], [rooms[b][r] for r in common])
+
+        vs_none = {}
+        if "no_adaptation" in rooms:
+            for m in by_method:
+                if m != "no_adaptation" and (found := interval(m, "no_adaptation")) is not None:
+                    vs_none[m] = found
+        others = [m for m in by_method if m != "ours" and not (m in METHODS and METHODS[m].oracle)]
+        ours_vs_best = None
+        if "ours" in rooms and others:
+            best = min(others, key=lambda m: means[key][m]["MAE"])
+            found = interval("ours", best)
+            ours_vs_best = None if found is None else (best, found)
+        out[key] = {"vs_none": vs_none, "ours_vs_best": ours_vs_best}
+    return out
+
+
+def significance_counts(records: Sequence[Mapping]) -> Dict[str, tuple]:
+    """``{"ours_beats_none": (measured, significant, settings), "ours_best": (...)}`` over every setting."""
+    means, compared = _mean_over_seeds(records), comparisons(records)
+    beats = best = settings = 0
+    beats_sig = best_sig = 0
+    for key, rows in means.items():
+        if "ours" not in rows or "no_adaptation" not in rows:
+            continue
+        settings += 1
+        beats += rows["ours"]["MAE"] < rows["no_adaptation"]["MAE"]
+        vs = compared[key]["vs_none"].get("ours")
+        beats_sig += bool(vs is not None and vs.significant and vs.mean < 0)
+        others = [m for m in rows if m != "ours" and not (m in METHODS and METHODS[m].oracle)]
+        best += all(rows["ours"]["MAE"] < rows[m]["MAE"] for m in others)
+        pair = compared[key]["ours_vs_best"]
+        best_sig += bool(pair is not None and pair[1].significant and pair[1].mean < 0)
+    if not any(c["vs_none"] for c in compared.values()):  # an older sweep: no per-room values
+        beats_sig = best_sig = None
+    return {"ours_beats_none": (beats, beats_sig, settings), "ours_best": (best, best_sig, settings)}
 
 
 def _ordered(rows: Mapping[str, dict], order: Sequence[str]) -> Dict[str, dict]:
@@ -101,15 +167,25 @@ def tables_markdown(records: Sequence[Mapping]) -> str:
         "Our numbers are on the embedded procedural benchmark (`pcal_jax.data`); each table is followed by the "
         f"paper's own numbers for the same setting, **{PAPER_LABEL}**, for comparison of trends only — "
         "they are different data and never mixed with ours. Bold: best non-oracle value. Metrics are per-image "
-        "means averaged over images, then over seeds.",
+        "means averaged over images, then over seeds. The last column is the MAE difference to no adaptation "
+        "with a 95 % paired bootstrap interval over rooms (the unit a method adapts on; seeds averaged per "
+        "room); † marks an interval that excludes zero.",
     ]
+    compared = comparisons(records)
     keys = sorted(ours, key=lambda k: (_protocol_rank(k[0]), _shift_rank(k[1])))
     for protocol, shift in keys:
         rows = _ordered(ours[(protocol, shift)], order)
         any_row = next(iter(rows.values()))
         parts += ["", f"## {protocol} · {shift}", "",
                   f"Ours: {any_row['num_images']} evaluated images, {any_row['seeds']} seed(s).", "",
-                  _markdown_table(rows, labels, oracle)]
+                  _markdown_table(rows, labels, oracle,
+                                  extra={m: _interval_text(i) for m, i in compared[(protocol, shift)]["vs_none"].items()},
+                                  extra_header="ΔMAE vs no adaptation [95 % CI]")]
+        pair = compared[(protocol, shift)]["ours_vs_best"]
+        if pair is not None:
+            verdict = "significant" if pair[1].significant else "not significant"
+            parts += ["", f"Ours − best other non-oracle ({labels.get(pair[0], pair[0])}): MAE "
+                          f"{_interval_text(pair[1])}, {verdict}."]
         paper_rows = paper.get((protocol, shift))
         if paper_rows:
             table_id = next(iter(paper_rows.values()))["table"]
@@ -130,7 +206,13 @@ def tables_markdown(records: Sequence[Mapping]) -> str:
         paper_cell = (f"{100 * (p['ours']['MAE'] / p['no_adaptation']['MAE'] - 1):+.1f}%"
                       if "ours" in p and "no_adaptation" in p else "–")
         lines.append(f"| {key[0]} · {key[1]} | " + " | ".join(cells) + f" | {paper_cell} |")
-    parts += ["", "\n".join(lines), ""]
+    counts = significance_counts(records)
+    beats, best = counts["ours_beats_none"], counts["ours_best"]
+    sig = ((f", {beats[1]}/{beats[2]} with a 95 % interval excluding zero", f", {best[1]}/{best[2]} significantly "
+            "ahead of the next best") if beats[1] is not None else (" (no per-room values: no intervals)", ""))
+    parts += ["", "\n".join(lines), "",
+              f"Ours better than no adaptation in {beats[0]}/{beats[2]} settings as measured{sig[0]}; best "
+              f"non-oracle method in {best[0]}/{best[2]} as measured{sig[1]}.", ""]
     return "\n".join(parts)
 
 
@@ -156,6 +238,11 @@ def summary(records: Sequence[Mapping]) -> str:
         wins = [ours[k][m]["MAE"] < ours[k]["no_adaptation"]["MAE"] for k in ours if m in ours[k] and "no_adaptation" in ours[k]]
         mean = f"{np.mean(maes):.4f}" if maes else "   –  "
         lines.append(f"{m:<20} {mean:>10}          {sum(wins)}/{len(wins)}")
+    counts = significance_counts(records)
+    (beats, beats_sig, n), (best, best_sig, _) = counts["ours_beats_none"], counts["ours_best"]
+    if n and beats_sig is not None:
+        lines.append(f"ours vs no_adaptation: better in {beats}/{n} settings ({beats_sig}/{n} significant); "
+                     f"best non-oracle in {best}/{n} ({best_sig}/{n} significant)")
     return "\n".join(lines)
 
 
@@ -237,6 +324,40 @@ def write_report(records: Sequence[Mapping], out: Path) -> List[Path]:
     return written
 
 
+# --------------------------------------------------------------------------------------
+# The results file: append-only JSONL, robust to a kill mid-write (the sweep writes it).
+# --------------------------------------------------------------------------------------
+
+
+def read_cells(path: Path, *, repair: bool = True) -> Dict[str, dict]:
+    """Finished cells of a ``cells.jsonl`` by cell id: the one reader of the sweep's results.
+
+    Only the last line can be torn (lines are appended whole and fsync'd): it is ignored, and
+    with ``repair`` removed from the file so appends stay whole. Any other unparsable line, or a
+    line without a ``cell`` id, means the file was edited: that is an error, not something to skip.
+    """
+    if not path.exists():
+        return {}
+    raw = path.read_bytes()
+    lines = raw.split(b"\n")
+    complete, tail = lines[:-1], lines[-1]  # tail is b"" when the file ends with a newline
+    done = {}
+    for number, line in enumerate(complete, 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:
+            raise SystemExit(f"error: {path} line {number} is not valid JSON; fix it or rerun with --fresh")
+        if not isinstance(record, dict) or "cell" not in record:
+            raise SystemExit(f"error: {path} line {number} has no 'cell' id; fix it or rerun with --fresh")
+        done[record["cell"]] = record
+    if tail.strip() and repair:
+        # A kill during the write of the last line: drop the fragment so appends stay whole.
+        io.atomic_write_bytes(path, b"".join(line + b"\n" for line in complete))
+    return done
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if len(argv) != 1:
@@ -245,7 +366,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     path = out / "cells.jsonl"
     if not path.exists():
         raise SystemExit(f"error: no {path}")
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip().endswith("}")]
+    records = list(read_cells(path, repair=False).values())
     for p in write_report(records, out):
         print(f"wrote {p}")
     return 0

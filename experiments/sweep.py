@@ -34,6 +34,7 @@ from tqdm import tqdm
 import pcal_jax
 from experiments import REPO_ROOT, enable_compilation_cache, report
 from experiments.configs import OFFLINE_SHIFT, PRESETS, SweepConfig, get_config
+from experiments.report import read_cells
 from experiments.pretrain import ensure_source_checkpoint
 from pcal_jax import adapt, io, metrics
 from pcal_jax.checkpoint import load_checkpoint
@@ -73,7 +74,15 @@ def _parse_list(text: Optional[str], valid: Sequence[str], what: str) -> Optiona
     bad = [s for s in items if s not in valid]
     if bad or not items:
         raise SystemExit(f"error: unknown {what} {', '.join(bad) or '(empty)'}; valid {what}: {', '.join(valid)}")
+    _reject_repeats(items, what)
     return items
+
+
+def _reject_repeats(items: Sequence, what: str) -> None:
+    # A repeated name would plan the same cell twice and count it as two seeds.
+    repeated = sorted({str(x) for x in items if list(items).count(x) > 1})
+    if repeated:
+        raise SystemExit(f"error: --{what} names {', '.join(repeated)} more than once")
 
 
 def plan_cells(config: SweepConfig) -> List[Cell]:
@@ -105,39 +114,9 @@ def resolve_config(args: argparse.Namespace) -> SweepConfig:
             changes["seeds"] = tuple(int(s) for s in args.seeds.split(","))
         except ValueError:
             raise SystemExit(f"error: --seeds takes comma-separated integers, got {args.seeds!r}")
+        _reject_repeats(changes["seeds"], "seeds")
     config = config.replace(**changes)
     return apply_overrides(config, getattr(args, "set", None) or ())
-
-
-# --------------------------------------------------------------------------------------
-# Results file: append-only JSONL, robust to a kill mid-write.
-# --------------------------------------------------------------------------------------
-
-
-def read_cells(path: Path) -> Dict[str, dict]:
-    """Finished cells of a ``cells.jsonl``; a torn (partial) last line is removed from the file.
-
-    Only the last line can be torn (lines are appended whole and fsync'd), so any other
-    unparsable line means the file was edited: that is an error, not something to skip.
-    """
-    if not path.exists():
-        return {}
-    raw = path.read_bytes()
-    lines = raw.split(b"\n")
-    complete, tail = lines[:-1], lines[-1]  # tail is b"" when the file ends with a newline
-    done = {}
-    for number, line in enumerate(complete, 1):
-        if not line.strip():
-            continue
-        try:
-            record = json.loads(line)
-        except json.JSONDecodeError:
-            raise SystemExit(f"error: {path} line {number} is not valid JSON; fix it or rerun with --fresh")
-        done[record["cell"]] = record
-    if tail.strip():
-        # A kill during the write of the last line: drop the fragment so appends stay whole.
-        io.atomic_write_bytes(path, b"".join(line + b"\n" for line in complete))
-    return done
 
 
 def code_version() -> str:
@@ -247,12 +226,16 @@ class Runner:
         has_gt = (gts > 0).any(axis=(1, 2))
         per_image = metrics.batch_depth_metrics(result.predictions[has_gt], gts[has_gt])
         scores = metrics.aggregate(per_image)
+        # Per room (the unit a method adapts on): what the report's paired bootstrap resamples.
+        rooms, image_mae = split.scene_ids[result.eval_indices][has_gt], np.asarray(per_image["MAE"])
+        scene_mae = {str(room): float(image_mae[rooms == room].mean()) for room in np.unique(rooms)}
         losses = [log["loss"] for log in result.logs if np.isfinite(log.get("loss", np.nan))]
         record = {
             "cell": cell.id, "protocol": cell.protocol, "shift": cell.shift, "method": cell.method, "seed": cell.seed,
             **{name: scores[name] for name in metrics.METRIC_NAMES},
             "num_images": scores["num_images"],
             "num_scenes": int(len(np.unique(split.scene_ids))),
+            "scene_mae": scene_mae,
             "steps": len(result.logs),
             "skipped_updates": int(result.state.skipped),
             "mean_loss": float(np.mean(losses)) if losses else None,
@@ -350,6 +333,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"estimated wall time: ~{estimate_seconds(cells, config) / 60:.1f} min (excluding data build and pretraining)")
         return 0
 
+    _check_writable(out)
     enable_compilation_cache()
     cells_path = out / "cells.jsonl"
     if args.fresh and cells_path.exists():
@@ -391,6 +375,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for path in written:
         print(f"wrote {path}")
     return 0
+
+
+def _check_writable(out: Path) -> None:
+    """Fail before any work when ``out`` cannot hold results."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / f".write-test-{os.getpid()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as error:
+        raise SystemExit(f"error: cannot write results to {out}: {error.strerror or error}")
 
 
 def apply_overrides(config: SweepConfig, assignments: Sequence[str]) -> SweepConfig:

@@ -92,6 +92,11 @@ def _all_finite(tree: Any) -> Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in leaves])) if leaves else jnp.bool_(True)
 
 
+def _keep_if(ok: Array, new: Any, old: Any) -> Any:
+    """``new`` where ``ok`` (a () bool), else ``old``, leaf by leaf."""
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)
+
+
 def make_predict(model) -> Callable:
     """jit'd ``predict(state, images (N, H, W, 3)) -> depth (N, H, W)`` in eval mode."""
 
@@ -129,7 +134,8 @@ def make_adapter(method: Method, model, config: AdaptConfig, *,
     ``weights`` (B,) (0 for the padding of a scene's last partial batch), plus what the
     method needs: ``depths`` (B, H, W) ground truth, ``source_images`` / ``source_depths``
     source-domain pairs. ``logs`` holds scalar ``loss``, ``skipped`` (1 if this update was
-    skipped because the loss or a gradient was not finite) and the method's own terms.
+    skipped because the loss, a gradient or — for bn_stats — the new statistics were not
+    finite: the state is then kept as it was) and the method's own terms.
 
     ``compiler_options``: XLA options for compiling this step alone (``jax.jit``'s). None: the
     project's defaults, ``step_compiler_options()`` (on CPU, XLA's YNNPACK fusions off); a
@@ -160,13 +166,16 @@ def make_adapter(method: Method, model, config: AdaptConfig, *,
 
     def step(state: AdaptState, batch: Mapping[str, Array], key: Array):
         _check_batch(batch, method)
-        no_loss = {"loss": jnp.zeros(()), "skipped": jnp.zeros((), jnp.int32)}
         if method.updates == "bn_stats":
             new_stats = _bn_statistics_update(forward, state, batch["images"], model.config.bn_momentum,
                                               method.params.momentum)
-            return state._replace(batch_stats=new_stats, step=state.step + 1), no_loss
+            ok = _all_finite(new_stats)  # one NaN pixel would poison every later prediction
+            skipped = (~ok).astype(jnp.int32)
+            new_state = state._replace(batch_stats=_keep_if(ok, new_stats, state.batch_stats), step=state.step + 1,
+                                       skipped=state.skipped + skipped)
+            return new_state, {"loss": jnp.zeros(()), "skipped": skipped}
         if method.objective is None:  # no_adaptation
-            return state._replace(step=state.step + 1), no_loss
+            return state._replace(step=state.step + 1), {"loss": jnp.zeros(()), "skipped": jnp.zeros((), jnp.int32)}
 
         def predict_ref(images):
             return jax.lax.stop_gradient(forward(state.ref_params, state.ref_batch_stats, images, train=False)[0])
@@ -189,11 +198,10 @@ def make_adapter(method: Method, model, config: AdaptConfig, *,
         updates, new_opt_state = optimizer.update(grads, state.opt_state, state.params)
         new_params = optax.apply_updates(state.params, updates)
         ok = jnp.isfinite(loss) & _all_finite(grads)
-        keep = lambda new, old: jax.tree_util.tree_map(lambda a, b: jnp.where(ok, a, b), new, old)  # noqa: E731
         new_state = state._replace(
-            params=keep(new_params, state.params),
-            opt_state=keep(new_opt_state, state.opt_state),
-            batch_stats=keep(new_stats, state.batch_stats),
+            params=_keep_if(ok, new_params, state.params),
+            opt_state=_keep_if(ok, new_opt_state, state.opt_state),
+            batch_stats=_keep_if(ok, new_stats, state.batch_stats),
             step=state.step + 1,
             skipped=state.skipped + (~ok).astype(jnp.int32),
         )

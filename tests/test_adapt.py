@@ -95,18 +95,12 @@ def test_step_runs_jitted_without_retrace_and_updates_only_what_it_may(setup, na
     # Reset is re-using the initial state: it is untouched by the steps (no donation).
     again, _ = step(state0, batch, jax.random.PRNGKey(1))
     assert not _changed(state1.params, again.params)
-
-
-def test_nan_images_skip_the_update_and_are_counted(setup):
-    model, variables, batch = setup
-    method = get_method("gt_training")
-    state0, step = build(method, model, variables, CONFIG)
+    # One NaN pixel: the update is skipped and counted, nothing non-finite enters the state.
     bad = dict(batch, images=batch["images"].at[0, 3, 4, 1].set(jnp.nan))
-    state1, logs = step(state0, bad, jax.random.PRNGKey(0))
-    assert int(logs["skipped"]) == 1 and int(state1.skipped) == 1
-    assert not _changed(state0.params, state1.params)
-    for v in _leaves_with_paths(state1.params).values():
-        assert np.all(np.isfinite(v))
+    after, bad_logs = step(state0, bad, jax.random.PRNGKey(3))
+    assert step._cache_size() == 1
+    assert int(bad_logs["skipped"]) == int(after.skipped) == (0 if method.updates == "none" else 1), name
+    assert not _changed(state0.params, after.params) and not _changed(state0.batch_stats, after.batch_stats)
 
 
 def _mae(predict, state, images, depths):

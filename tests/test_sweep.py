@@ -52,7 +52,11 @@ def test_smoke_preset_end_to_end(smoke_run):
     # Every markdown table row has the 9 columns.
     for line in tables.splitlines():
         if line.startswith("| ") and "method" not in line and "protocol" not in line:
-            assert line.count("|") in (10, 2 + len(config.methods)), line
+            assert line.count("|") in (10, 11, 2 + len(config.methods)), line
+    # Our tables carry the bootstrap column; every record its per-room MAE.
+    assert "ΔMAE vs no adaptation [95 % CI]" in tables and "settings as measured" in tables
+    for r in records:
+        assert r["scene_mae"] and all(v >= 0 for v in r["scene_mae"].values())
     for png in [out / "mae_per_shift.png", out / "qualitative_online_gamma.png"]:
         assert png.read_bytes()[:8] == PNG, png
 
@@ -192,3 +196,29 @@ def test_set_reaches_nested_fields_and_method_params():
     config = sweep.resolve_config(args)
     assert config.adapt.views.num_views == 5 and config.adapt.geometry.scale_invariant is False
     assert dict(config.method_params) == {"mask.grid": (2, 4)}
+
+
+@pytest.mark.parametrize("flag, value, repeated", [("--methods", "ours,flip,ours", "ours"), ("--seeds", "0,1,0", "0")])
+def test_repeated_names_are_an_error(flag, value, repeated):
+    with pytest.raises(SystemExit, match=f"names {repeated} more than once"):
+        sweep.main(["--preset", "smoke", "--dry-run", flag, value])
+
+
+def test_an_unwritable_out_fails_before_any_work(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    with pytest.raises(SystemExit, match="cannot write results to"):
+        sweep.main(["--preset", "smoke", "--out", str(blocker / "results"), "--no-progress"])
+
+
+def test_the_results_reader_names_an_edited_line(tmp_path):
+    from experiments import report
+
+    path = tmp_path / "cells.jsonl"
+    path.write_text('{"cell": "a", "MAE": 1}\n{"MAE": 2}\n')
+    with pytest.raises(SystemExit, match="line 2 has no 'cell' id"):
+        report.read_cells(path)
+    # A torn last line that happens to end in "}" is ignored by the report and left in place.
+    path.write_text('{"cell": "a", "MAE": 1}\n{"cell": "b", "x": {}')
+    assert list(report.read_cells(path, repair=False)) == ["a"] and path.read_text().endswith("{}")
+    assert list(report.read_cells(path)) == ["a"] and path.read_text() == '{"cell": "a", "MAE": 1}\n'

@@ -12,6 +12,20 @@ from pcal_jax import style
 from pcal_jax.losses.common import Array, Predict, check_depth, check_image, depth_of, masked_mean, masked_rmse, predict_depths
 
 
+# The arguments the three losses share, documented once and spliced into each docstring.
+_SOURCE_PAIR_DOC = """      image: (H, W, 3) target-domain image I_t.
+      source_image: (H_s, W_s, 3) source-domain image I_s (labelled).
+      source_depth: (H_s, W_s) its ground-truth range D_s (0 = invalid).
+"""
+_STYLE_FN_DOC = """      style_fn: F_style(content, style) -> content-shaped image; ``style.adain`` when None.
+"""
+
+
+def _pair_doc(fn):
+    fn.__doc__ = fn.__doc__.replace("      <source pair>\n", _SOURCE_PAIR_DOC).replace("      <style_fn>\n", _STYLE_FN_DOC)
+    return fn
+
+
 def _stylise(style_fn, content, style_image):
     return style.adain(content, style_image) if style_fn is None else style_fn(content, style_image)
 
@@ -35,8 +49,7 @@ def _edge_aware_smoothness(depth: Array, image: Array) -> Array:
     return masked_mean(jnp.abs(dx) * wx, vx) + masked_mean(jnp.abs(dy) * wy, vy)
 
 
-
-
+@_pair_doc
 def t2net_loss(
     depth: Array,
     image: Array,
@@ -58,11 +71,9 @@ def t2net_loss(
 
     Args:
       depth: (H, W) prediction D̂ = F(I_t) (gradient flows, smoothness term).
-      image: (H, W, 3) target-domain image I_t.
-      source_image: (H_s, W_s, 3) source-domain image I_s (labelled).
-      source_depth: (H_s, W_s) its ground-truth range D_s (0 = invalid).
+      <source pair>
       predict: the network, (H, W, 3) -> (H, W) [or (depth, features)].
-      style_fn: F_style(content, style) -> content-shaped image; ``style.adain`` when None.
+      <style_fn>
       smooth_weight: λ.
 
     Returns:
@@ -77,6 +88,7 @@ def t2net_loss(
     return supervised + smooth_weight * _edge_aware_smoothness(depth, image)
 
 
+@_pair_doc
 def crdoco_loss(
     depth: Array,
     image: Array,
@@ -98,11 +110,9 @@ def crdoco_loss(
 
     Args:
       depth: (H, W) prediction D̂ = F(I_t) (gradient flows).
-      image: (H, W, 3) target-domain image I_t.
-      source_image: (H_s, W_s, 3) source-domain image I_s (labelled).
-      source_depth: (H_s, W_s) its ground-truth range D_s (0 = invalid).
+      <source pair>
       predict: the network, (H, W, 3) -> (H, W) [or (depth, features)].
-      style_fn: F_style(content, style) -> content-shaped image; ``style.adain`` when None.
+      <style_fn>
       consistency_weight: λ.
 
     Returns:
@@ -129,6 +139,7 @@ def _check_pair(output) -> None:
         raise TypeError("feature_consistency_loss needs predict to return a (depth, features) pair")
 
 
+@_pair_doc
 def feature_consistency_loss(
     features: Array,
     image: Array,
@@ -150,11 +161,9 @@ def feature_consistency_loss(
 
     Args:
       features: (h, w, C) features φ(I_t) of the network on the target image (gradient flows).
-      image: (H, W, 3) target-domain image I_t.
-      source_image: (H_s, W_s, 3) source-domain image I_s (labelled).
-      source_depth: (H_s, W_s) its ground-truth range D_s (0 = invalid).
+      <source pair>
       predict: the network, (H, W, 3) -> (depth (H, W), features (h, w, C)).
-      style_fn: F_style(content, style) -> content-shaped image; ``style.adain`` when None.
+      <style_fn>
       consistency_weight: λ.
 
     Returns:

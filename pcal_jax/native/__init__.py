@@ -13,8 +13,7 @@ Nothing depends on it: without a compiler, when the build fails, with
 XLA search (the same neighbours, ties aside; tested). A failed build is reported once as a
 warning with the compiler's message.
 
-A departure from DESIGN.md's layout, which has no compiled code: this sub-package sits under
-``knn.py`` (its only user) and holds process state — whether the library was built and
+This sub-package sits under ``knn.py`` (its only user) and holds process state — whether the library was built and
 registered, and the ``disabled()`` switch — the way JAX's own caches do; traced programs stay
 pure functions of their inputs.
 """
