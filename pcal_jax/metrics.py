@@ -25,6 +25,12 @@ differs from it otherwise (images with more valid pixels weigh more in a pooled 
 All functions are jit-able: masked means, no boolean indexing. An image without any valid
 pixel gets NaN metrics (the official code's mean of an empty tensor is NaN too) — drop such
 images before aggregating, or ``aggregate`` propagates the NaN.
+
+A NaN prediction at a selected pixel makes *every* metric of that image NaN (not only the
+error means: the δ thresholds would otherwise count the pixel as a miss and stay finite
+beside a NaN MAE). This holds eagerly and under jit/vmap alike, and ``aggregate`` carries
+the NaN on. NaN predictions at pixels that are not selected (gt = 0, or outside ``valid``)
+do not matter. A NaN ground-truth pixel fails ``gt > 0`` and is not selected (as 0 is).
 """
 
 from __future__ import annotations
@@ -63,7 +69,8 @@ def depth_metrics(
         clamped from above, gt overwritten where pred exceeds max_depth).
 
     Returns:
-      dict ``METRIC_NAMES -> float32 scalar``; NaN where the image has no valid pixel.
+      dict ``METRIC_NAMES -> float32 scalar``; NaN where the image has no valid pixel, and
+      every metric NaN (never a mix) where ``pred`` is NaN at any selected pixel.
     """
     pred = jnp.asarray(pred, jnp.float32)
     gt = jnp.asarray(gt, jnp.float32)
@@ -96,7 +103,7 @@ def depth_metrics(
     sq = diff * diff
     log_diff = jnp.log10(gt_c) - jnp.log10(pred_c)  # both >= min_depth > 0: finite
     ratio = jnp.maximum(gt_c / pred_c, pred_c / gt_c)
-    return {
+    values = {
         "MAE": mean(jnp.abs(diff)),
         "AbsRel": mean(jnp.abs(diff) / gt_c),
         "SqRel": mean(sq / gt_c),
@@ -106,6 +113,10 @@ def depth_metrics(
         "delta2": mean((ratio < 1.25**2).astype(jnp.float32)),
         "delta3": mean((ratio < 1.25**3).astype(jnp.float32)),
     }
+    # A NaN prediction at a selected pixel poisons every metric alike (no finite δ next to a
+    # NaN MAE). Selecting with where leaves the values of NaN-free images bit for bit.
+    nan_pred = jnp.any(mask & jnp.isnan(pred))
+    return {name: jnp.where(nan_pred, jnp.nan, value) for name, value in values.items()}
 
 
 def batch_depth_metrics(

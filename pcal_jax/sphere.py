@@ -8,10 +8,21 @@ Conventions (DESIGN.md §2, the contract every module follows):
   ``(cos v · sin u, cos v · cos u, −sin v)``: the centre column looks along +y, moving
   right in the image turns toward +x, the top row looks up (+z).
 * Depth is *range* (Euclidean distance from the camera centre) in metres; 0 marks invalid.
+  A range is never negative, NaN or infinite.
 * Longitude wraps (period W in x); latitude clamps.
 
 Every function here is unbatched (one panorama), pure, jit-able and differentiable;
-batch with ``jax.vmap``.
+batch with ``jax.vmap``. Three take a batch themselves where the rank says so without
+ambiguity: ``flip`` and ``rotate`` a (B, H, W, C) stack, ``depth_to_points`` a (B, H, W)
+stack of range maps. A 3-D panorama is always one (H, W, C) image — a (B, H, W) stack of
+depth maps passed to ``flip`` or ``rotate`` would be read as one image with W channels, so
+give such a stack a channel axis, (B, H, W, 1), or vmap.
+
+Input checks (issue #20: bad input never yields a silent wrong answer). Shapes and dtypes
+are checked always (at trace time, so under ``jax.jit`` too). Values — NaN, negative
+ranges, a matrix that is not a rotation — can only be checked on concrete arrays: they are
+checked when a function is called eagerly, and *not* for traced arguments (under
+``jax.jit``, ``jax.vmap`` or ``jax.grad``), where a NaN passes through as NaN.
 """
 
 from __future__ import annotations
@@ -20,6 +31,7 @@ from typing import Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Array = jax.Array
 
@@ -36,6 +48,101 @@ __all__ = [
     "rotate",
     "flip",
 ]
+
+
+# ------------------------------------------------------------------ input checks
+# Shared with warp and stretch (same layer of geometry). Static checks raise at trace time;
+# the value checks look only at concrete arrays and return silently for a jax Tracer.
+
+ROTATION_TOLERANCE = 1e-4  # max |RᵀR − I| and |det R − 1| of an accepted rotation
+SINGULAR_TOLERANCE = 1e-6  # smallest / largest singular value below which a map is singular
+
+
+def _is_concrete(x) -> bool:
+    """True unless ``x`` is a jax Tracer (an argument traced by jit, vmap, grad...)."""
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _matrix_text(m: np.ndarray) -> str:
+    return np.array2string(np.asarray(m), precision=6, separator=", ").replace("\n", "")
+
+
+def _check_range_values(where: str, name: str, depth) -> None:
+    """Eager only: a range map holds finite values >= 0 (0 = invalid); ValueError otherwise."""
+    if not _is_concrete(depth):
+        return
+    values = np.asarray(depth, dtype=np.float64)
+    nan, negative = np.isnan(values), values < 0
+    infinite = np.isinf(values) & ~negative
+    bad = nan | negative | infinite
+    if not bad.any():
+        return
+    parts = []
+    if nan.any():
+        parts.append(f"{int(nan.sum())} NaN")
+    if negative.any():
+        parts.append(f"{int(negative.sum())} negative (min {values[negative].min():g})")
+    if infinite.any():
+        parts.append(f"{int(infinite.sum())} +inf")
+    first = tuple(int(i) for i in np.argwhere(bad)[0])
+    raise ValueError(
+        f"{where}: {name} must be a range map of finite values >= 0 (0 marks an invalid pixel), got "
+        f"{', '.join(parts)} of {values.size} values in shape {values.shape} (first at index {first})"
+    )
+
+
+def _check_matrix_shape(where: str, name: str, matrix) -> None:
+    """Always (static): ``matrix`` is (3, 3)."""
+    shape = tuple(jnp.shape(matrix))
+    if shape != (3, 3):
+        raise ValueError(f"{where}: {name} must be a (3, 3) matrix, got shape {shape}")
+
+
+def _check_finite(where: str, name: str, x) -> None:
+    """Eager only: every value of ``x`` is finite."""
+    if _is_concrete(x):
+        values = np.asarray(x, dtype=np.float64)
+        if not np.isfinite(values).all():
+            raise ValueError(f"{where}: {name} must be finite, got {_matrix_text(values)}")
+
+
+def _check_rotation_values(where: str, name: str, rotation) -> None:
+    """Eager only: ``rotation`` is finite and a rotation (orthonormal, det +1, within 1e-4)."""
+    _check_finite(where, name, rotation)
+    if not _is_concrete(rotation):
+        return
+    m = np.asarray(rotation, dtype=np.float64)
+    error = float(np.abs(m.T @ m - np.eye(3)).max())
+    det = float(np.linalg.det(m))
+    if error > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+        raise ValueError(
+            f"{where}: {name} must be a rotation (orthonormal with det +1, tolerance {ROTATION_TOLERANCE:g}), "
+            f"got max |RᵀR − I| = {error:.3g} and det = {det:.6g} for {_matrix_text(m)}"
+        )
+
+
+def _check_linear_map_values(where: str, name: str, matrix) -> None:
+    """Eager only: ``matrix`` is finite and invertible (any linear map, rigid or not)."""
+    _check_finite(where, name, matrix)
+    if not _is_concrete(matrix):
+        return
+    m = np.asarray(matrix, dtype=np.float64)
+    singular_values = np.linalg.svd(m, compute_uv=False)
+    if not singular_values[-1] > SINGULAR_TOLERANCE * singular_values[0]:
+        raise ValueError(
+            f"{where}: {name} must be an invertible linear map, got a singular matrix {_matrix_text(m)} "
+            f"(singular values {_matrix_text(singular_values)})"
+        )
+
+
+def _check_points_shape(where: str, name: str, points) -> None:
+    """Always (static): ``points`` is (..., 3)."""
+    shape = tuple(jnp.shape(points))
+    if len(shape) < 1 or shape[-1] != 3:
+        raise ValueError(f"{where}: {name} must be (..., 3) points (x, y, z), got shape {shape}")
+
+
+# ------------------------------------------------------------------ geometry
 
 
 def pixel_lonlat(height: int, width: int) -> Tuple[Array, Array]:
@@ -76,8 +183,9 @@ def rays_to_lonlat(points: Array) -> Tuple[Array, Array]:
     """Longitude and latitude of directions (..., 3), which need not be unit length.
 
     NaN-free values and gradients everywhere, including the poles and the origin (where
-    the angle is defined as 0).
+    the angle is defined as 0). A last axis other than 3 is a ValueError.
     """
+    _check_points_shape("rays_to_lonlat", "points", points)
     x, y, z = points[..., 0], points[..., 1], points[..., 2]
     u = _safe_atan2(x, y)
     v = _safe_atan2(-z, _safe_sqrt(x * x + y * y))
@@ -101,8 +209,20 @@ def lonlat_to_pixels(u: Array, v: Array, height: int, width: int) -> Array:
 
 
 def depth_to_points(depth: Array) -> Array:
-    """3-D points (H, W, 3) in the camera frame of a range map (H, W); invalid (0) pixels map to 0."""
-    height, width = depth.shape
+    """3-D points (H, W, 3) in the camera frame of a range map (H, W); invalid (0) pixels map to 0.
+
+    A (B, H, W) stack of range maps gives (B, H, W, 3) (a range map has no channel axis, so
+    the rank is unambiguous); any other rank is a ValueError.
+
+    ``depth`` must be >= 0 (0 marks an invalid pixel) and finite: a negative, NaN or
+    infinite range is a ValueError — checked when called eagerly; under jit (or vmap/grad)
+    it is not checked and passes through (a NaN range gives NaN points).
+    """
+    if jnp.ndim(depth) not in (2, 3):
+        raise ValueError(f"depth_to_points: depth must be a range map (H, W) or a stack (B, H, W), "
+                         f"got shape {jnp.shape(depth)}")
+    _check_range_values("depth_to_points", "depth", depth)
+    height, width = depth.shape[-2:]
     return pixel_rays(height, width) * depth[..., None]
 
 
@@ -112,7 +232,10 @@ def points_to_pixels(points: Array, height: int, width: int) -> Tuple[Array, Arr
     Returns:
       ``(xy, range)``: float (..., 2) pixel coordinates (x, y) in the pixel-centre
       convention (x ∈ [−0.5, W − 0.5), y ∈ [−0.5, H − 0.5]) and the range (...) of each point.
+
+    Points whose last axis is not 3 are a ValueError.
     """
+    _check_points_shape("points_to_pixels", "points", points)
     u, v = rays_to_lonlat(points)
     distance = _safe_sqrt(jnp.sum(points * points, axis=-1))
     return lonlat_to_pixels(u, v, height, width), distance
@@ -134,12 +257,16 @@ def sample(image: Array, xy: Array, *, mode: str = "bilinear") -> Array:
       image: (H, W) or (H, W, C) panorama.
       xy: (..., 2) float pixel coordinates (x, y), pixel centres on integers. x wraps with
         period W (x = −0.5 is the even blend of the last and first columns); y is clamped to
-        [0, H − 1].
+        [0, H − 1]. A last axis other than 2 is a ValueError.
       mode: ``"bilinear"`` (differentiable in the image and the coordinates) or ``"nearest"``.
 
     Returns:
-      (...) for an (H, W) image, (..., C) for an (H, W, C) image.
+      (...) for an (H, W) image, (..., C) for an (H, W, C) image. ``"nearest"`` keeps the
+      image's dtype; ``"bilinear"`` blends in floating point (an integer image gives floats).
     """
+    xy_shape = tuple(jnp.shape(xy))
+    if len(xy_shape) < 1 or xy_shape[-1] != 2:
+        raise ValueError(f"sample: xy must be (..., 2) pixel coordinates (x, y), got shape {xy_shape}")
     height, width = image.shape[:2]
     flat, channels = _wrap_rows(image)
     x = xy[..., 0]
@@ -204,13 +331,36 @@ def rotate(pano: Array, rotation: Array, *, mode: str = "bilinear") -> Array:
     Args:
       pano: (H, W) or (H, W, C): an image or a range map (a pure rotation leaves ranges
         unchanged, so a depth map is rotated like an image; use ``mode="nearest"`` for depth
-        with holes to avoid blending valid ranges with zeros).
-      rotation: (3, 3) orientation of the new camera in the source camera frame.
+        with holes to avoid blending valid ranges with zeros). A 4-D (B, H, W, C) array is
+        a batch, each panorama rotated by the same ``rotation`` (vmap for one rotation per
+        panorama). A 3-D array is always one (H, W, C) panorama: give a (B, H, W) stack of
+        depth maps a channel axis, or vmap. Other ranks are a ValueError. With
+        ``mode="bilinear"`` the panorama must be floating point (an image in [0, 1]); an
+        integer or boolean one is a TypeError (``mode="nearest"`` takes any dtype).
+      rotation: (3, 3) orientation of the new camera in the source camera frame: a rotation.
+        Another shape is a ValueError (always); a non-finite matrix, or one that is not
+        orthonormal with det +1 (tolerance 1e-4), is a ValueError — checked when called
+        eagerly; under jit it is not checked (a NaN rotation gives a NaN-sampled result).
 
     Returns:
       Same shape as ``pano``: pixel ray d of the new camera looks along ``R d`` in the source
       frame, where the source is sampled.
     """
+    ndim = jnp.ndim(pano)
+    if ndim not in (2, 3, 4):
+        raise ValueError(f"rotate: pano must be a panorama (H, W) or (H, W, C), or a batch (B, H, W, C), "
+                         f"got shape {jnp.shape(pano)}")
+    _check_matrix_shape("rotate", "rotation", rotation)
+    if mode == "bilinear" and not jnp.issubdtype(pano.dtype, jnp.floating):
+        raise TypeError(f"rotate: pano must be floating point for mode='bilinear' (an image in [0, 1]), "
+                        f"got dtype {pano.dtype}; convert it, or use mode='nearest'")
+    _check_rotation_values("rotate", "rotation", rotation)
+    if ndim == 4:
+        return jax.vmap(lambda p: _rotate_one(p, rotation, mode))(pano)
+    return _rotate_one(pano, rotation, mode)
+
+
+def _rotate_one(pano: Array, rotation: Array, mode: str) -> Array:
     height, width = pano.shape[:2]
     source_dirs = pixel_rays(height, width) @ rotation.T
     u, v = rays_to_lonlat(source_dirs)
@@ -218,5 +368,16 @@ def rotate(pano: Array, rotation: Array, *, mode: str = "bilinear") -> Array:
 
 
 def flip(pano: Array) -> Array:
-    """Horizontal mirror (H, W[, C]) -> same shape: longitude u maps to −u, exactly."""
-    return jnp.flip(pano, axis=1)
+    """Horizontal mirror (H, W[, C]) -> same shape: longitude u maps to −u, exactly.
+
+    A 4-D (B, H, W, C) array is a batch: each panorama is mirrored (axis 2). A 3-D array is
+    always one (H, W, C) panorama — a (B, H, W) stack of depth maps would be flipped upside
+    down, so give it a channel axis or vmap. Other ranks are a ValueError.
+    """
+    ndim = jnp.ndim(pano)
+    if ndim in (2, 3):
+        return jnp.flip(pano, axis=1)
+    if ndim == 4:
+        return jnp.flip(pano, axis=2)
+    raise ValueError(f"flip: pano must be a panorama (H, W) or (H, W, C), or a batch (B, H, W, C), "
+                     f"got shape {jnp.shape(pano)}")

@@ -12,6 +12,12 @@ Depth maps are stretched with the exact range of the scaled point,
 ``r' = r · sqrt(k² cos² v_src + sin² v_src)``, not the unit-sphere approximation.
 ``k`` may be a traced scalar, so a vmapped batch can use a different k per sample.
 
+Input checks (issue #20): k must be a real number (a string, bool, None or complex value is
+a TypeError, always) and a scalar (ValueError, always); k <= 0, NaN or inf is a ValueError
+when k is concrete (an eager call) — under jit or vmap k is not checked, and a NaN k gives
+NaN pixels. A range map must be finite and >= 0 (0 marks an invalid pixel): ValueError,
+checked when called eagerly; under jit a NaN passes through as NaN.
+
 This module also holds the scene-size rule of Eq. 1 (``SceneSizeRule``, ``scene_size``) and
 the stretch factors it implies, used by the synthetic views and by the stretch loss alike.
 """
@@ -24,6 +30,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pcal_jax import sphere
 
@@ -53,18 +60,33 @@ def _source_pixels(height: int, width: int, k) -> tuple[Array, Array]:
     return sphere.lonlat_to_pixels(u, v_src, height, width), v_src
 
 
-def _check_k(k) -> Array:
+def _check_k(k, where: str) -> Array:
+    """k as a float32 scalar: TypeError unless a real number, ValueError unless a scalar;
+    eagerly (k concrete) also ValueError unless finite and > 0."""
+    if isinstance(k, (str, bytes, bool, np.bool_)) or k is None:
+        raise TypeError(f"{where}: stretch factor k must be a real number, got {type(k).__name__} {k!r}")
+    dtype = k.dtype if hasattr(k, "dtype") else np.asarray(k).dtype
+    if dtype == np.bool_ or not (jnp.issubdtype(dtype, jnp.integer) or jnp.issubdtype(dtype, jnp.floating)):
+        raise TypeError(f"{where}: stretch factor k must be a real number, got dtype {dtype} ({k!r})")
     k = jnp.asarray(k, dtype=jnp.float32)
     if k.ndim != 0:
-        raise ValueError(f"stretch factor k must be a scalar (vmap for per-sample k), got shape {k.shape}")
+        raise ValueError(f"{where}: stretch factor k must be a scalar (vmap for per-sample k), got shape {k.shape}")
+    if sphere._is_concrete(k):
+        value = float(k)
+        if not (math.isfinite(value) and value > 0):
+            raise ValueError(f"{where}: stretch factor k must be finite and > 0, got k = {value}")
     return k
 
 
 def stretch_image(image: Array, k) -> Array:
-    """Pano-stretch an image (H, W, C) or (H, W) by k (scalar > 0) -> same shape, bilinear."""
+    """Pano-stretch an image (H, W, C) or (H, W) by k (scalar > 0) -> same shape, bilinear.
+
+    k: a real scalar; non-numeric is a TypeError, k <= 0, NaN or inf a ValueError (checked
+    when called eagerly; under jit a NaN k gives NaN pixels).
+    """
     if image.ndim not in (2, 3):
         raise ValueError(f"stretch_image expects (H, W) or (H, W, C), got shape {image.shape}")
-    k = _check_k(k)
+    k = _check_k(k, "stretch_image")
     xy, _ = _source_pixels(image.shape[0], image.shape[1], k)
     return sphere.sample(image, xy)
 
@@ -75,10 +97,16 @@ def stretch_depth(depth: Array, k, *, min_weight: float = 0.5) -> Array:
     Invalid pixels (0) are excluded from the bilinear interpolation: an output pixel takes
     the normalised blend of its valid source neighbours, and is 0 (invalid) when their
     bilinear weight is below ``min_weight``.
+
+    ``depth`` must be finite and >= 0 (0 marks an invalid pixel) and k a real scalar > 0:
+    a negative/NaN/infinite range or k <= 0/NaN/inf is a ValueError, a non-numeric k a
+    TypeError. The values are checked when called eagerly; under jit a NaN passes through
+    as NaN.
     """
     if depth.ndim != 2:
         raise ValueError(f"stretch_depth expects a range map (H, W), got shape {depth.shape}")
-    k = _check_k(k)
+    k = _check_k(k, "stretch_depth")
+    sphere._check_range_values("stretch_depth", "depth", depth)
     xy, v_src = _source_pixels(depth.shape[0], depth.shape[1], k)
     valid = (depth > 0).astype(depth.dtype)
     weight = sphere.sample(valid, xy)
@@ -94,8 +122,11 @@ def stretch_transform(k) -> Array:
 
     Used as the "rotation" of the view transform ``Rᵀ (p − t)`` (symmetric, t = 0) when a
     stretched image plays the role of a synthetic view.
+
+    k: a real scalar (TypeError / ValueError otherwise); k <= 0, NaN or inf is a ValueError
+    when called eagerly (under jit a NaN k gives a NaN matrix).
     """
-    k = jnp.asarray(k, dtype=jnp.float32)
+    k = _check_k(k, "stretch_transform")
     return jnp.diag(jnp.stack([k, k, jnp.ones_like(k)]))
 
 

@@ -5,6 +5,14 @@ at t in the source camera frame with orientation R, so a source point p has coor
 ``Rᵀ (p − t)`` in the new camera. ``rotation`` may be any invertible linear map (e.g.
 ``stretch.stretch_transform(k)``), which the formulas below never assume orthonormal
 except where a function says so.
+
+Input checks (issue #20), as in ``sphere``: shapes and dtypes always (at trace time, so
+under jit too); values only when a function is called eagerly. Images are floating point
+([0, 1] by the project's conventions): an integer image is a TypeError. A pose's
+``rotation`` must be (3, 3) and ``translation`` (3,) (always); eagerly, both must be finite
+and the rotation an invertible (not necessarily orthonormal) map, else ValueError. A range
+map must be finite and >= 0 (0 marks an invalid pixel), else ValueError (eagerly). Under
+jit (or vmap/grad) the values are not checked: a NaN passes through as NaN.
 """
 
 from __future__ import annotations
@@ -22,22 +30,41 @@ __all__ = ["transform_points", "synthesize_view", "fill_holes", "backward_warp",
 
 
 def transform_points(points: Array, rotation: Array, translation: Array) -> Array:
-    """Source-frame points (..., 3) -> new-camera coordinates ``Rᵀ (p − t)`` (..., 3)."""
+    """Source-frame points (..., 3) -> new-camera coordinates ``Rᵀ (p − t)`` (..., 3).
+
+    ``rotation`` is any invertible (3, 3) linear map (a rotation, or a stretch
+    ``diag(k, k, 1)``), ``translation`` a (3,) vector. Wrong shapes are a ValueError; a
+    non-finite pose or a singular map is a ValueError — checked when called eagerly; under
+    jit a NaN passes through as NaN.
+    """
+    sphere._check_points_shape("transform_points", "points", points)
+    _check_pose("transform_points", rotation, translation)
     return (points - translation) @ rotation
 
 
-def _check_pose(rotation: Array, translation: Array) -> None:
-    if rotation.shape != (3, 3):
-        raise ValueError(f"rotation must be (3, 3), got shape {rotation.shape}")
-    if translation.shape != (3,):
-        raise ValueError(f"translation must be (3,), got shape {translation.shape}")
+def _check_pose(where: str, rotation: Array, translation: Array) -> None:
+    """Shapes always; eagerly also finite values and an invertible ``rotation``."""
+    shape = tuple(jnp.shape(rotation))
+    if shape != (3, 3):
+        raise ValueError(f"{where}: rotation must be (3, 3), got shape {shape}")
+    shape = tuple(jnp.shape(translation))
+    if shape != (3,):
+        raise ValueError(f"{where}: translation must be (3,), got shape {shape}")
+    sphere._check_linear_map_values(where, "rotation", rotation)
+    sphere._check_finite(where, "translation", translation)
 
 
-def _check_rgbd(image: Array, depth: Array) -> None:
+def _check_float_image(where: str, image: Array) -> None:
+    if not jnp.issubdtype(image.dtype, jnp.floating):
+        raise TypeError(f"{where}: image must be floating point (an image in [0, 1]), got dtype {image.dtype}")
+
+
+def _check_rgbd(image: Array, depth: Array, where: str = "") -> None:
     if image.ndim != 3 or depth.ndim != 2 or image.shape[:2] != depth.shape:
         raise ValueError(
-            f"expected image (H, W, C) and depth (H, W) of the same size, got {image.shape} and {depth.shape}"
+            f"{where}: expected image (H, W, C) and depth (H, W) of the same size, got {image.shape} and {depth.shape}"
         )
+    _check_float_image(where, image)
 
 
 def _splat_targets(xy: Array, height: int, width: int) -> Tuple[Array, Array]:
@@ -78,17 +105,24 @@ def synthesize_view(
     in x. Differentiable w.r.t. image, depth and pose.
 
     Args:
-      image: (H, W, C) source image.
-      depth: (H, W) source range map; pixels with depth 0 are not splatted.
-      rotation: (3, 3) orientation R of the new camera in the source frame.
-      translation: (3,) position t of the new camera in the source frame (metres).
+      image: (H, W, C) source image, floating point (an integer image is a TypeError: it
+        would quantise the splat's weights and ranges).
+      depth: (H, W) source range map; pixels with depth 0 are not splatted. Negative, NaN
+        or infinite ranges are a ValueError — checked when called eagerly; under jit a NaN
+        passes through as NaN.
+      rotation: (3, 3) orientation R of the new camera in the source frame; any invertible
+        map is accepted (``stretch.stretch_transform(k)`` splats the stretched scene).
+        Non-finite or singular: ValueError, checked when called eagerly.
+      translation: (3,) position t of the new camera in the source frame (metres); finite
+        (checked when called eagerly).
 
     Returns:
       ``(image, depth, valid)``: (H, W, C) image and (H, W) range seen from the new camera,
       both 0 where invalid, and the (H, W) boolean validity mask.
     """
-    _check_rgbd(image, depth)
-    _check_pose(rotation, translation)
+    _check_rgbd(image, depth, "synthesize_view")
+    _check_pose("synthesize_view", rotation, translation)
+    sphere._check_range_values("synthesize_view", "depth", depth)
     height, width, channels = image.shape
     points = transform_points(sphere.depth_to_points(depth), rotation, translation).reshape(-1, 3)
     xy, ranges = sphere.points_to_pixels(points, height, width)
@@ -118,14 +152,18 @@ def fill_holes(image: Array, valid: Array) -> Array:
     docs/decisions.md, "Filling the splat's holes"); the loss still uses only the valid pixels.
 
     Args:
-      image: (H, W, C) image; H and W need not be powers of two (odd levels stop early).
-      valid: (H, W) boolean mask of the pixels to keep.
+      image: (H, W, C) image, floating point (TypeError otherwise); H and W need not be
+        powers of two (odd levels stop early).
+      valid: (H, W) boolean mask of the pixels to keep (another dtype is a TypeError).
 
     Returns:
       (H, W, C) image with every pixel filled where any pixel is valid.
     """
     if image.ndim != 3 or valid.shape != image.shape[:2]:
         raise ValueError(f"fill_holes expects image (H, W, C) and valid (H, W), got {image.shape} and {valid.shape}")
+    _check_float_image("fill_holes", image)
+    if valid.dtype != jnp.bool_:
+        raise TypeError(f"fill_holes: valid must be a boolean mask, got dtype {valid.dtype}")
     weight = valid.astype(image.dtype)[..., None]
     levels = [(image * weight, weight)]
     while levels[-1][1].shape[0] % 2 == 0 and levels[-1][1].shape[1] % 2 == 0 and levels[-1][1].shape[0] > 1:
@@ -152,15 +190,20 @@ def backward_warp(image: Array, depth: Array, rotation: Array, translation: Arra
     periodic in x). Differentiable w.r.t. the image, the depth and the pose.
 
     Args:
-      image: (H, W, C) source image.
-      depth: (H, W) range map of the *new* camera.
-      rotation, translation: pose of the new camera in the source frame, (3, 3) and (3,).
+      image: (H, W, C) source image, floating point (TypeError otherwise).
+      depth: (H, W) range map of the *new* camera; 0 marks an invalid pixel. Negative, NaN
+        or infinite ranges are a ValueError — checked when called eagerly; under jit a NaN
+        passes through as NaN.
+      rotation, translation: pose of the new camera in the source frame, (3, 3) and (3,);
+        the rotation may be any invertible map. Non-finite values or a singular map are a
+        ValueError, checked when called eagerly.
 
     Returns:
       ``(image, valid)``: (H, W, C) warped image (0 where invalid) and the (H, W) mask depth > 0.
     """
-    _check_rgbd(image, depth)
-    _check_pose(rotation, translation)
+    _check_rgbd(image, depth, "backward_warp")
+    _check_pose("backward_warp", rotation, translation)
+    sphere._check_range_values("backward_warp", "depth", depth)
     height, width = depth.shape
     points = sphere.depth_to_points(depth) @ rotation.T + translation
     xy, _ = sphere.points_to_pixels(points, height, width)
