@@ -14,6 +14,7 @@ from typing import Any, Tuple
 
 from pcal_jax.config import AdaptConfig
 from pcal_jax.losses import ChamferNormalOptions
+from pcal_jax.methods import METHODS
 from pcal_jax.stretch import SceneSizeRule
 from pcal_jax.views import ViewConfig
 
@@ -28,10 +29,7 @@ OFFLINE_PROTOCOLS = ("offline_5pct", "offline_10pct")
 # The paper's offline tables use the target data set as is.
 OFFLINE_SHIFT = "dataset_shift"
 
-ALL_METHODS = (
-    "no_adaptation", "bn_stats", "tent", "flip", "mask", "photometric", "pseudo_label",
-    "t2net", "crdoco", "feature_consistency", "gt_training", "ours",
-)
+ALL_METHODS = tuple(METHODS)  # the registry's order: the paper's table order
 
 
 @dataclasses.dataclass(frozen=True)

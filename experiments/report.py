@@ -2,8 +2,9 @@
 
 ``write_report(records, out)`` writes ``tables.md``, ``mae_per_shift.png`` and one
 ``qualitative_<protocol>_<shift>.png`` per saved panel, each atomically; it only reads the
-cell records and the saved qualitative arrays, so it can be rerun on any finished sweep:
-``python -m experiments.report results/default``.
+cell records and the saved qualitative arrays, so it can be rerun on any finished sweep, and
+it merges the result files of a sharded one (``--shard``): ``python -m experiments.report
+results/default``.
 """
 
 from __future__ import annotations
@@ -358,15 +359,34 @@ def read_cells(path: Path, *, repair: bool = True) -> Dict[str, dict]:
     return done
 
 
+def results_files(out: Path) -> List[Path]:
+    """The result files of a sweep folder: ``cells.jsonl`` and every shard's ``cells.shard-K-of-N.jsonl``."""
+    return [p for p in [out / "cells.jsonl"] + sorted(out.glob("cells.shard-*-of-*.jsonl")) if p.exists()]
+
+
+def read_results(out: Path, *, own: Path | None = None) -> Dict[str, dict]:
+    """Every finished cell of a sweep folder, merged over its result files (one per shard).
+
+    Only ``own`` (the file this process appends to) has its torn last line removed; the other
+    files may be in use by other shards, so their torn tails are only ignored.
+    """
+    done: Dict[str, dict] = {}
+    for path in results_files(out):
+        for cell, record in read_cells(path, repair=path == own).items():
+            done.setdefault(cell, record)
+    return done
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--out"]:
+        argv = argv[1:]
     if len(argv) != 1:
-        raise SystemExit("usage: python -m experiments.report RESULTS_DIR")
+        raise SystemExit("usage: python -m experiments.report [--out] RESULTS_DIR")
     out = Path(argv[0])
-    path = out / "cells.jsonl"
-    if not path.exists():
-        raise SystemExit(f"error: no {path}")
-    records = list(read_cells(path, repair=False).values())
+    if not results_files(out):
+        raise SystemExit(f"error: no cells.jsonl or cells.shard-*.jsonl in {out}")
+    records = list(read_results(out).values())
     for p in write_report(records, out):
         print(f"wrote {p}")
     return 0

@@ -1,8 +1,8 @@
 """``python -m experiments.sweep``: the paper's comparison on the embedded benchmark.
 
 Runs every cell (method × shift × protocol × seed) of a preset, one JSON line per finished
-cell in ``<out>/cells.jsonl``, then writes ``tables.md`` (ours beside the paper's numbers,
-labelled as the paper's) and figures. Rerunning the same command skips finished cells; a
+cell in ``<out>/cells.jsonl`` (with ``--shard K/N``, one file a shard: ``cells.shard-K-of-N.jsonl``),
+then writes ``tables.md`` (ours beside the paper's numbers, labelled as the paper's) and figures. Rerunning the same command skips finished cells; a
 sweep killed at any moment resumes without losing or duplicating a cell (a torn last line is
 dropped and the cell rerun); ``--fresh`` starts over.
 
@@ -34,7 +34,7 @@ from tqdm import tqdm
 import pcal_jax
 from experiments import REPO_ROOT, enable_compilation_cache, report
 from experiments.configs import OFFLINE_SHIFT, PRESETS, SweepConfig, get_config
-from experiments.report import read_cells
+from experiments.report import read_results
 from experiments.pretrain import ensure_source_checkpoint
 from pcal_jax import adapt, io, metrics
 from pcal_jax.checkpoint import load_checkpoint
@@ -290,7 +290,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--protocols", help="comma-separated: online, offline_5pct, offline_10pct, continual")
     parser.add_argument("--seeds", help="comma-separated integer seeds (default: 0)")
     parser.add_argument("--out", help="output folder (default: results/<preset>)")
-    parser.add_argument("--fresh", action="store_true", help="discard finished cells in --out and start over")
+    parser.add_argument("--fresh", action="store_true",
+                        help="discard finished cells in --out (with --shard: this shard's) and start over")
+    parser.add_argument("--shard", metavar="K/N",
+                        help="run shard K of N (0 <= K < N): every N-th cell; shards share --out, each "
+                             "appending to its own cells.shard-K-of-N.jsonl (e.g. --shard $SLURM_ARRAY_TASK_ID/8)")
     parser.add_argument("--dry-run", action="store_true", help="print the plan and an estimate, run nothing")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
     parser.add_argument("--validation", action="store_true",
@@ -325,20 +329,23 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     suffix = ("-validation" if args.validation else "") + ("" if args.dataset == "embedded" else f"-{args.dataset}")
     out = Path(args.out) if args.out else REPO_ROOT / "results" / (config.preset + suffix)
     cells = plan_cells(config)
+    shard = parse_shard(args.shard)
+    mine = cells if shard is None else shard_cells(cells, *shard)
 
     if args.dry_run:
-        print(f"preset {config.preset}: {len(cells)} cells -> {out}")
-        for cell in cells:
+        which = "" if shard is None else f" (shard {shard[0]}/{shard[1]}: {len(mine)} of them)"
+        print(f"preset {config.preset}: {len(cells)} cells{which} -> {out}")
+        for cell in mine:
             print("  " + cell.id)
-        print(f"estimated wall time: ~{estimate_seconds(cells, config) / 60:.1f} min (excluding data build and pretraining)")
+        print(f"estimated wall time: ~{estimate_seconds(mine, config) / 60:.1f} min (excluding data build and pretraining)")
         return 0
 
     _check_writable(out)
     enable_compilation_cache()
-    cells_path = out / "cells.jsonl"
+    cells_path = out / ("cells.jsonl" if shard is None else f"cells.shard-{shard[0]}-of-{shard[1]}.jsonl")
     if args.fresh and cells_path.exists():
         cells_path.unlink()
-    done = read_cells(cells_path)
+    done = read_results(out, own=cells_path)
     # The config is checked even when nothing is left to run: a changed --set must not
     # silently re-report old cells.
     config_hash = io.config_hash(config.to_dict())
@@ -346,8 +353,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     if changed:
         raise SystemExit(f"error: {len(changed)} finished cells in {cells_path} were made with another config "
                          f"(e.g. {changed[0]}); use another --out or --fresh")
-    todo = [c for c in cells if c.id not in done]
-    print(f"preset {config.preset}: {len(cells)} cells, {len(cells) - len(todo)} already done, {len(todo)} to run -> {out}")
+    todo = [c for c in mine if c.id not in done]
+    which = "" if shard is None else f" (shard {shard[0]}/{shard[1]}: {len(mine)})"
+    print(f"preset {config.preset}: {len(cells)} cells{which}, {len(mine) - len(todo)} already done, "
+          f"{len(todo)} to run -> {out}")
     if todo:
         runner = Runner(config, out, progress=not args.no_progress, validation=args.validation,
                         dataset=args.dataset, data_root=args.data_root, data_split=args.data_split,
@@ -375,6 +384,25 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     for path in written:
         print(f"wrote {path}")
     return 0
+
+
+def parse_shard(text: Optional[str]) -> Optional[tuple]:
+    """``"K/N"`` -> (K, N) with 0 <= K < N (None: the whole sweep)."""
+    if text is None:
+        return None
+    k, sep, n = text.partition("/")
+    try:
+        k, n = int(k), int(n)
+    except ValueError:
+        k = n = None
+    if not sep or k is None or not 0 <= k < n:
+        raise SystemExit(f"error: --shard takes K/N with 0 <= K < N (e.g. 0/4), got {text!r}")
+    return k, n
+
+
+def shard_cells(cells: Sequence[Cell], k: int, n: int) -> List[Cell]:
+    """Shard ``k`` of ``n``: every n-th cell of the plan from the k-th (a deterministic 1/n)."""
+    return list(cells[k::n])
 
 
 def _check_writable(out: Path) -> None:

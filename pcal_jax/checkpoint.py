@@ -13,6 +13,11 @@ writes leaves a JSON whose hash does not match, which ``load_checkpoint`` report
 Loading checks the stored arrays against the variable shapes of the requested (or stored)
 ``ModelConfig`` and fails with ``ArchitectureMismatchError`` naming the missing, unexpected
 and mis-shaped keys.
+
+Weights are finite: ``save_checkpoint`` refuses variables holding a NaN or inf, and
+``load_checkpoint`` refuses a file holding one (``NonFiniteWeightsError``, a ValueError
+naming the first bad leaf's path, in params-then-batch_stats order, and how many leaves
+are bad), so a diverged run can neither be saved nor restored without a word.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ __all__ = [
     "FORMAT",
     "Checkpoint",
     "ArchitectureMismatchError",
+    "NonFiniteWeightsError",
     "save_checkpoint",
     "load_checkpoint",
     "read_metadata",
@@ -50,6 +56,10 @@ _COLLECTIONS = ("params", "batch_stats")
 
 class ArchitectureMismatchError(ValueError):
     """The stored variables do not have the keys/shapes of the requested architecture."""
+
+
+class NonFiniteWeightsError(ValueError):
+    """Variables (to save, or in a checkpoint file) hold NaN or infinite values."""
 
 
 class Checkpoint(NamedTuple):
@@ -119,6 +129,29 @@ def check_architecture(variables: Mapping[str, Any], config: ModelConfig, *, sou
     raise ArchitectureMismatchError("\n".join(lines))
 
 
+def _check_finite_weights(variables: Mapping[str, Any], *, source: str) -> None:
+    """Raise ``NonFiniteWeightsError`` naming the first leaf (params first) with a NaN/inf."""
+    bad = []
+    for collection in _COLLECTIONS:
+        for key, leaf in _flatten({collection: variables[collection]}).items():
+            values = np.asarray(leaf)
+            if np.issubdtype(values.dtype, np.inexact) and not np.isfinite(values).all():
+                bad.append((key, values))
+    if not bad:
+        return
+    key, values = bad[0]
+    nan, inf = int(np.isnan(values).sum()), int(np.isinf(values).sum())
+    first = tuple(int(i) for i in np.argwhere(~np.isfinite(values))[0])
+    others = ""
+    if len(bad) > 1:
+        names = [k for k, _ in bad[1:4]] + (["..."] if len(bad) > 4 else [])
+        others = f"; {len(bad) - 1} more non-finite leaves ({', '.join(names)})"
+    raise NonFiniteWeightsError(
+        f"{source} hold non-finite weights: {key} {values.shape} {values.dtype} has {nan} NaN and {inf} inf "
+        f"of {values.size} values (first at index {first}){others}"
+    )
+
+
 def save_checkpoint(path: str | Path, variables: Mapping[str, Any], config: ModelConfig, *,
                     metadata: Mapping[str, Any] | None = None) -> Dict[str, Any]:
     """Write ``variables`` (``{"params", "batch_stats"}``) and ``config`` to ``path`` + JSON.
@@ -131,6 +164,9 @@ def save_checkpoint(path: str | Path, variables: Mapping[str, Any], config: Mode
 
     Returns:
       The metadata dict written, including ``content_sha256`` and ``size_bytes``.
+
+    Raises:
+      NonFiniteWeightsError: a variable holds NaN or inf (named; nothing is written).
     """
     path = Path(path)
     if path.suffix != ".msgpack":
@@ -143,6 +179,7 @@ def save_checkpoint(path: str | Path, variables: Mapping[str, Any], config: Mode
         raise ValueError(f"variables must have exactly the collections {_COLLECTIONS}, got {sorted(variables)}")
     check_architecture(variables, config, source="variables to save")
     arrays = jax.tree_util.tree_map(np.asarray, {c: variables[c] for c in _COLLECTIONS})
+    _check_finite_weights(arrays, source="variables to save")
     config_json = json.dumps(config.to_dict(), sort_keys=True)
     payload = serialization.to_bytes({"format": FORMAT, "model_config": config_json, "variables": arrays})
     meta = dict(metadata or {})
@@ -187,6 +224,7 @@ def load_checkpoint(path: str | Path, *, config: ModelConfig | None = None) -> C
       ArchitectureMismatchError: the stored variables do not fit ``config`` (the message
         names the keys and shapes); also raised when the shapes fit but the stored config
         differs from ``config`` in other fields (named in the message).
+      NonFiniteWeightsError: the file holds NaN or inf weights (the first bad leaf named).
     """
     path = Path(path)
     if not path.exists():
@@ -209,5 +247,6 @@ def load_checkpoint(path: str | Path, *, config: ModelConfig | None = None) -> C
         a, b = stored_config.to_dict(), config.to_dict()
         diffs = [f"{k}: stored {a[k]!r}, requested {b[k]!r}" for k in a if a[k] != b[k]]
         raise ArchitectureMismatchError(f"checkpoint {path.name} was saved with another ModelConfig: " + "; ".join(diffs))
+    _check_finite_weights(restored["variables"], source=f"checkpoint {path}")
     variables = jax.tree_util.tree_map(jnp.asarray, {c: restored["variables"][c] for c in _COLLECTIONS})
     return Checkpoint(variables=variables, config=stored_config, metadata=meta)

@@ -222,3 +222,28 @@ def test_the_results_reader_names_an_edited_line(tmp_path):
     path.write_text('{"cell": "a", "MAE": 1}\n{"cell": "b", "x": {}')
     assert list(report.read_cells(path, repair=False)) == ["a"] and path.read_text().endswith("{}")
     assert list(report.read_cells(path)) == ["a"] and path.read_text() == '{"cell": "a", "MAE": 1}\n'
+
+
+def test_two_shards_in_parallel_make_the_unsharded_cells_and_tables(tmp_path):
+    base = [sys.executable, "-m", "experiments.sweep", "--preset", "smoke", "--no-progress",
+            "--methods", "no_adaptation,flip", "--shifts", "dataset_shift,gamma", "--protocols", "online"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    whole, sharded = tmp_path / "whole", tmp_path / "sharded"
+    procs = [subprocess.Popen(base + ["--out", str(whole)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.PIPE)]
+    procs += [subprocess.Popen(base + ["--out", str(sharded), "--shard", f"{k}/2"], cwd=REPO, env=env,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE) for k in (0, 1)]
+    for proc in procs:
+        assert proc.wait(timeout=900) == 0, proc.stderr.read().decode()[-2000:]
+    shard_files = sorted(p.name for p in sharded.glob("cells*.jsonl"))
+    assert shard_files == ["cells.shard-0-of-2.jsonl", "cells.shard-1-of-2.jsonl"]
+    assert [len(_lines(sharded / name)) for name in shard_files] == [2, 2]
+    metrics = ("MAE", "AbsRel", "RMSE", "delta1", "scene_mae", "steps", "config_hash")
+    one = {r["cell"]: {m: r[m] for m in metrics} for r in _lines(whole / "cells.jsonl")}
+    from experiments import report
+
+    merged = {c: {m: r[m] for m in metrics} for c, r in report.read_results(sharded).items()}
+    assert merged == one and len(one) == 4
+    # The tables the report merges from the shards are the unsharded run's, byte for byte.
+    assert report.main(["--out", str(sharded)]) == 0
+    assert (sharded / "tables.md").read_text() == (whole / "tables.md").read_text()
