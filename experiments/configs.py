@@ -43,7 +43,8 @@ class SweepConfig:
     methods: Tuple[str, ...] = ALL_METHODS
     shifts: Tuple[str, ...] = ONLINE_SHIFTS
     protocols: Tuple[str, ...] = ("online",) + OFFLINE_PROTOCOLS
-    seeds: Tuple[int, ...] = (0,)
+    seeds: Tuple[int, ...] = (0,)  # adaptation seeds: offline splits, source pairs, step keys
+    data_seeds: Tuple[int, ...] = (0,)  # which target rooms: 0 = the benchmark's own, d > 0 others
     pretrain_preset: str = "default"  # experiments.pretrain preset, if the checkpoint must be (re)built
     qualitative_methods: Tuple[str, ...] = ("no_adaptation", "ours")
     # N_aug per protocol where it should differ from the protocol's own (paper: 20 / 10 offline);
@@ -131,4 +132,10 @@ def _paper() -> SweepConfig:
     )
 
 
-PRESETS = {"smoke": _smoke, "default": _default, "paper": _paper}
+def _report() -> SweepConfig:
+    # The default preset on 3 sets of target rooms × 2 adaptation seeds: the tables' intervals
+    # then resample 18 rooms per setting instead of 6 (six default sweeps of work; --dry-run).
+    return _default().replace(preset="report", data_seeds=(0, 1, 2), seeds=(0, 1))
+
+
+PRESETS = {"smoke": _smoke, "default": _default, "paper": _paper, "report": _report}

@@ -283,8 +283,11 @@ def qualitative_figures(out: Path) -> List[Path]:
     panels: Dict[str, Dict[str, dict]] = defaultdict(dict)
     for file in sorted(folder.glob("*.npz")):
         arrays, meta = io.load_arrays(file)
-        protocol, shift, method, _ = meta["cell"].split("/")
-        panels[f"{protocol}_{shift}"][method] = arrays
+        parts = meta["cell"].split("/")  # protocol/shift/method[/dataD]/seedS
+        if len(parts) != 4:
+            continue  # another data seed's rooms: the panels show the benchmark's own
+        protocol, shift, method, _ = parts
+        panels[f"{protocol}_{shift}"].setdefault(method, arrays)  # the first seed
     written = []
     for name, methods in sorted(panels.items()):
         if not {"no_adaptation", "ours"} <= set(methods):

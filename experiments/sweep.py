@@ -47,19 +47,24 @@ from pcal_jax.protocols import PROTOCOLS, run_protocol
 from pcal_jax.shifts import SHIFTS, apply_shift
 
 VALIDATION_SEED_OFFSET = 1000  # --validation draws target scenes from data seed + this
+DATA_SEED_STRIDE = 100  # data seed d draws target scenes from data seed + d · this (d < 10: below validation's)
+TARGET_SPLITS = ("target", "large", "small")
 
 
 class Cell(NamedTuple):
-    """One unit of work and of resumption."""
+    """One unit of work and of resumption: a method under a protocol and a shift, with an
+    adaptation seed and a data seed (which target rooms; 0 = the benchmark's own)."""
 
     protocol: str
     shift: str
     method: str
     seed: int
+    data_seed: int = 0
 
     @property
     def id(self) -> str:
-        return f"{self.protocol}/{self.shift}/{self.method}/seed{self.seed}"
+        data = f"/data{self.data_seed}" if self.data_seed else ""
+        return f"{self.protocol}/{self.shift}/{self.method}{data}/seed{self.seed}"
 
 
 # --------------------------------------------------------------------------------------
@@ -88,12 +93,13 @@ def _reject_repeats(items: Sequence, what: str) -> None:
 def plan_cells(config: SweepConfig) -> List[Cell]:
     """All cells of a config, in run order (cheap methods first within each shift)."""
     cells = []
-    for seed in config.seeds:
-        for protocol in config.protocols:
-            shifts = (OFFLINE_SHIFT,) if protocol.startswith("offline") else config.shifts
-            for shift in shifts:
-                for method in config.methods:
-                    cells.append(Cell(protocol, shift, method, seed))
+    for data_seed in config.data_seeds:
+        for seed in config.seeds:
+            for protocol in config.protocols:
+                shifts = (OFFLINE_SHIFT,) if protocol.startswith("offline") else config.shifts
+                for shift in shifts:
+                    for method in config.methods:
+                        cells.append(Cell(protocol, shift, method, seed, data_seed))
     return cells
 
 
@@ -115,6 +121,14 @@ def resolve_config(args: argparse.Namespace) -> SweepConfig:
         except ValueError:
             raise SystemExit(f"error: --seeds takes comma-separated integers, got {args.seeds!r}")
         _reject_repeats(changes["seeds"], "seeds")
+    if getattr(args, "data_seeds", None) is not None:
+        try:
+            changes["data_seeds"] = tuple(int(s) for s in args.data_seeds.split(","))
+        except ValueError:
+            raise SystemExit(f"error: --data-seeds takes comma-separated integers, got {args.data_seeds!r}")
+        _reject_repeats(changes["data_seeds"], "data-seeds")
+        if not all(0 <= d < VALIDATION_SEED_OFFSET // DATA_SEED_STRIDE for d in changes["data_seeds"]):
+            raise SystemExit(f"error: --data-seeds must lie in 0..{VALIDATION_SEED_OFFSET // DATA_SEED_STRIDE - 1}")
     config = config.replace(**changes)
     return apply_overrides(config, getattr(args, "set", None) or ())
 
@@ -159,11 +173,15 @@ class Runner:
                                                                    "height": self.data_config.height,
                                                                    "width": self.data_config.width,
                                                                    "version": CACHE_VERSION})}
+        if dataset != "embedded" and config.data_seeds != (0,):
+            raise SystemExit("error: --data-seeds draws other rooms of the embedded benchmark; a real data set has its own")
+        # Held-out target scenes for choosing hyper-parameters: same generator, another seed,
+        # so no reported cell is ever used for tuning. The source splits stay the same.
+        self._target_seed = self.data_config.seed + (VALIDATION_SEED_OFFSET if validation else 0)
         if validation:
-            # Held-out target scenes for choosing hyper-parameters: same generator, another seed,
-            # so no reported cell is ever used for tuning. The source splits stay the same.
-            held_out = dataclasses.replace(self.data_config, seed=self.data_config.seed + VALIDATION_SEED_OFFSET)
-            self.splits.update(load_splits(held_out, progress=progress, splits=("target", "large", "small")))
+            held_out = dataclasses.replace(self.data_config, seed=self._target_seed)
+            self.splits.update(load_splits(held_out, progress=progress, splits=TARGET_SPLITS))
+        self._data_splits = {0: self.splits}
         self.model = make_model(config.model)
         if weights is not None:
             checkpoint = load_checkpoint(weights)  # e.g. Pano3D weights from `python -m pcal_jax.convert`
@@ -189,10 +207,19 @@ class Runner:
             "host": platform.node(),
         }
 
-    def shifted(self, shift: str, seed: int):
-        if (shift, seed) not in self._shifted:
-            self._shifted[(shift, seed)] = apply_shift(shift, self.splits, seed=seed)
-        return self._shifted[(shift, seed)]
+    def splits_for(self, data_seed: int) -> dict:
+        """The splits with data seed ``data_seed``'s target rooms (the source splits are shared)."""
+        if data_seed not in self._data_splits:
+            other = dataclasses.replace(self.data_config, seed=self._target_seed + DATA_SEED_STRIDE * data_seed)
+            self._data_splits[data_seed] = {**self.splits,
+                                            **load_splits(other, progress=self.progress, splits=TARGET_SPLITS)}
+        return self._data_splits[data_seed]
+
+    def shifted(self, shift: str, seed: int, data_seed: int = 0):
+        key = (shift, seed, data_seed)
+        if key not in self._shifted:
+            self._shifted[key] = apply_shift(shift, self.splits_for(data_seed), seed=seed)
+        return self._shifted[key]
 
     def method(self, name: str):
         """The registry entry ``name`` with the config's ``method_params`` applied."""
@@ -213,7 +240,7 @@ class Runner:
     def run_cell(self, cell: Cell) -> dict:
         start = time.perf_counter()
         method = self.method(cell.method)
-        split = self.shifted(cell.shift, cell.seed)
+        split = self.shifted(cell.shift, cell.seed, cell.data_seed)
         adapter, adapt_config = self.adapter(cell.method, cell.protocol)
         source = self.splits["source_train"]
         result = run_protocol(
@@ -228,10 +255,13 @@ class Runner:
         scores = metrics.aggregate(per_image)
         # Per room (the unit a method adapts on): what the report's paired bootstrap resamples.
         rooms, image_mae = split.scene_ids[result.eval_indices][has_gt], np.asarray(per_image["MAE"])
-        scene_mae = {str(room): float(image_mae[rooms == room].mean()) for room in np.unique(rooms)}
+        # Rooms of another data seed are other rooms: their keys say which.
+        prefix = f"data{cell.data_seed}:" if cell.data_seed else ""
+        scene_mae = {f"{prefix}{room}": float(image_mae[rooms == room].mean()) for room in np.unique(rooms)}
         losses = [log["loss"] for log in result.logs if np.isfinite(log.get("loss", np.nan))]
         record = {
             "cell": cell.id, "protocol": cell.protocol, "shift": cell.shift, "method": cell.method, "seed": cell.seed,
+            "data_seed": cell.data_seed,
             **{name: scores[name] for name in metrics.METRIC_NAMES},
             "num_images": scores["num_images"],
             "num_scenes": int(len(np.unique(split.scene_ids))),
@@ -245,7 +275,7 @@ class Runner:
         if cell.method in self.config.qualitative_methods:
             first = 0
             io.save_arrays(
-                self.out / "qualitative" / f"{cell.protocol}_{cell.shift}_{cell.method}_seed{cell.seed}.npz",
+                self.out / "qualitative" / (cell.id.replace("/", "_") + ".npz"),
                 {
                     "image": split.images[result.eval_indices[first]],
                     "gt": gts[first],
@@ -284,11 +314,12 @@ def build_parser() -> argparse.ArgumentParser:
     """The sweep's command line."""
     parser = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--preset", default="default", help="smoke | default | paper (default: default)")
+    parser.add_argument("--preset", default="default", help="smoke | default | paper | report (default: default)")
     parser.add_argument("--methods", help="comma-separated method ids (default: the preset's)")
     parser.add_argument("--shifts", help="comma-separated online shifts (default: the preset's)")
     parser.add_argument("--protocols", help="comma-separated: online, offline_5pct, offline_10pct, continual")
-    parser.add_argument("--seeds", help="comma-separated integer seeds (default: 0)")
+    parser.add_argument("--seeds", help="comma-separated adaptation seeds (default: the preset's)")
+    parser.add_argument("--data-seeds", help="comma-separated data seeds 0..9: other target rooms (default: the preset's)")
     parser.add_argument("--out", help="output folder (default: results/<preset>)")
     parser.add_argument("--fresh", action="store_true",
                         help="discard finished cells in --out (with --shard: this shard's) and start over")

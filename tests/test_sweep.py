@@ -247,3 +247,17 @@ def test_two_shards_in_parallel_make_the_unsharded_cells_and_tables(tmp_path):
     # The tables the report merges from the shards are the unsharded run's, byte for byte.
     assert report.main(["--out", str(sharded)]) == 0
     assert (sharded / "tables.md").read_text() == (whole / "tables.md").read_text()
+
+
+def test_data_seeds_are_other_rooms(tmp_path):
+    out = tmp_path / "data"
+    assert sweep.main(["--preset", "smoke", "--out", str(out), "--no-progress", "--methods", "no_adaptation",
+                       "--shifts", "dataset_shift", "--protocols", "online", "--data-seeds", "0,1"]) == 0
+    records = {r["data_seed"]: r for r in _lines(out / "cells.jsonl")}
+    assert sorted(records) == [0, 1]
+    assert records[1]["cell"] == "online/dataset_shift/no_adaptation/data1/seed0"
+    assert all(room.startswith("data1:") for room in records[1]["scene_mae"])
+    assert not any(room.startswith("data") for room in records[0]["scene_mae"])
+    assert records[0]["MAE"] != records[1]["MAE"]  # other rooms, another score
+    with pytest.raises(SystemExit, match="0..9"):
+        sweep.main(["--preset", "smoke", "--dry-run", "--data-seeds", "10"])
