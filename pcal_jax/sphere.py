@@ -22,7 +22,9 @@ Input checks (issue #20: bad input never yields a silent wrong answer). Shapes a
 are checked always (at trace time, so under ``jax.jit`` too). Values — NaN, negative
 ranges, a matrix that is not a rotation — can only be checked on concrete arrays: they are
 checked when a function is called eagerly, and *not* for traced arguments (under
-``jax.jit``, ``jax.vmap`` or ``jax.grad``), where a NaN passes through as NaN.
+``jax.jit``, ``jax.vmap`` or ``jax.grad``), where such values pass through unchecked: a
+NaN stays NaN where it is computed with, or makes the pixels it reaches invalid where a
+``> 0`` test selects them. Each function's docstring says which.
 """
 
 from __future__ import annotations
@@ -340,7 +342,8 @@ def rotate(pano: Array, rotation: Array, *, mode: str = "bilinear") -> Array:
       rotation: (3, 3) orientation of the new camera in the source camera frame: a rotation.
         Another shape is a ValueError (always); a non-finite matrix, or one that is not
         orthonormal with det +1 (tolerance 1e-4), is a ValueError — checked when called
-        eagerly; under jit it is not checked (a NaN rotation gives a NaN-sampled result).
+        eagerly; under jit it is not checked (a NaN rotation gives NaN pixels with
+        ``mode="bilinear"``, arbitrary ones with ``"nearest"``).
 
     Returns:
       Same shape as ``pano``: pixel ray d of the new camera looks along ``R d`` in the source

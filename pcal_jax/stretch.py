@@ -14,9 +14,11 @@ Depth maps are stretched with the exact range of the scaled point,
 
 Input checks (issue #20): k must be a real number (a string, bool, None or complex value is
 a TypeError, always) and a scalar (ValueError, always); k <= 0, NaN or inf is a ValueError
-when k is concrete (an eager call) — under jit or vmap k is not checked, and a NaN k gives
-NaN pixels. A range map must be finite and >= 0 (0 marks an invalid pixel): ValueError,
-checked when called eagerly; under jit a NaN passes through as NaN.
+when k is concrete (an eager call) — under jit or vmap k is not checked: a NaN k passes
+through as NaN pixels, and k <= 0 gives a meaningless (collapsed or upside-down) panorama.
+A range map must be finite and >= 0 (0 marks an invalid pixel): ValueError, checked when
+called eagerly; under jit it is not checked: such a pixel fails ``depth > 0`` and counts
+as invalid, and a NaN may leak into the neighbouring output pixels as NaN.
 
 This module also holds the scene-size rule of Eq. 1 (``SceneSizeRule``, ``scene_size``) and
 the stretch factors it implies, used by the synthetic views and by the stretch loss alike.
@@ -100,8 +102,9 @@ def stretch_depth(depth: Array, k, *, min_weight: float = 0.5) -> Array:
 
     ``depth`` must be finite and >= 0 (0 marks an invalid pixel) and k a real scalar > 0:
     a negative/NaN/infinite range or k <= 0/NaN/inf is a ValueError, a non-numeric k a
-    TypeError. The values are checked when called eagerly; under jit a NaN passes through
-    as NaN.
+    TypeError. The values are checked when called eagerly; under jit they are not: a NaN
+    k passes through as NaN; a negative or NaN range fails ``depth > 0`` and counts as
+    invalid, and a NaN may leak into the neighbouring output pixels as NaN.
     """
     if depth.ndim != 2:
         raise ValueError(f"stretch_depth expects a range map (H, W), got shape {depth.shape}")

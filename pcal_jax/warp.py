@@ -12,7 +12,8 @@ under jit too); values only when a function is called eagerly. Images are floati
 ``rotation`` must be (3, 3) and ``translation`` (3,) (always); eagerly, both must be finite
 and the rotation an invertible (not necessarily orthonormal) map, else ValueError. A range
 map must be finite and >= 0 (0 marks an invalid pixel), else ValueError (eagerly). Under
-jit (or vmap/grad) the values are not checked: a NaN passes through as NaN.
+jit (or vmap/grad) the values are not checked and pass through: a NaN stays NaN, or (a NaN
+range, selected by ``depth > 0``) leaves invalid pixels; each docstring says which.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ def transform_points(points: Array, rotation: Array, translation: Array) -> Arra
     ``rotation`` is any invertible (3, 3) linear map (a rotation, or a stretch
     ``diag(k, k, 1)``), ``translation`` a (3,) vector. Wrong shapes are a ValueError; a
     non-finite pose or a singular map is a ValueError — checked when called eagerly; under
-    jit a NaN passes through as NaN.
+    jit it is not checked and a NaN passes through as NaN.
     """
     sphere._check_points_shape("transform_points", "points", points)
     _check_pose("transform_points", rotation, translation)
@@ -108,11 +109,13 @@ def synthesize_view(
       image: (H, W, C) source image, floating point (an integer image is a TypeError: it
         would quantise the splat's weights and ranges).
       depth: (H, W) source range map; pixels with depth 0 are not splatted. Negative, NaN
-        or infinite ranges are a ValueError — checked when called eagerly; under jit a NaN
-        passes through as NaN.
+        or infinite ranges are a ValueError — checked when called eagerly; under jit they
+        are not checked: such a pixel fails ``depth > 0`` and is not splatted, and a NaN
+        or infinite one may also leave holes (invalid pixels) or NaN where it lands.
       rotation: (3, 3) orientation R of the new camera in the source frame; any invertible
         map is accepted (``stretch.stretch_transform(k)`` splats the stretched scene).
-        Non-finite or singular: ValueError, checked when called eagerly.
+        Non-finite or singular: ValueError, checked when called eagerly (under jit a NaN
+        rotation leaves every pixel invalid).
       translation: (3,) position t of the new camera in the source frame (metres); finite
         (checked when called eagerly).
 
@@ -192,11 +195,11 @@ def backward_warp(image: Array, depth: Array, rotation: Array, translation: Arra
     Args:
       image: (H, W, C) source image, floating point (TypeError otherwise).
       depth: (H, W) range map of the *new* camera; 0 marks an invalid pixel. Negative, NaN
-        or infinite ranges are a ValueError — checked when called eagerly; under jit a NaN
-        passes through as NaN.
+        or infinite ranges are a ValueError — checked when called eagerly; under jit they
+        are not checked, fail ``depth > 0`` and come out as invalid pixels.
       rotation, translation: pose of the new camera in the source frame, (3, 3) and (3,);
         the rotation may be any invertible map. Non-finite values or a singular map are a
-        ValueError, checked when called eagerly.
+        ValueError, checked when called eagerly (under jit a NaN pose gives NaN pixels).
 
     Returns:
       ``(image, valid)``: (H, W, C) warped image (0 where invalid) and the (H, W) mask depth > 0.

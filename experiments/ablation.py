@@ -1,0 +1,151 @@
+"""``python -m experiments.ablation``: the paper's loss ablation (Table B.2) on the embedded benchmark.
+
+Offline adaptation with 10 % of one room's images (at least one) and N_aug = 10, evaluated on
+the rest of the room, for each of our three losses alone — normal, stretch, Chamfer (ours with
+the other two weights at 0) — all three together, and the baselines' losses (flip, mask,
+photometric, pseudo labelling), beside no adaptation. Two rooms, as in the paper (OmniScenes
+Room 5 under dataset shift and the Wedding Hall, a large scene): the dataset-shift room is a
+room of the target split, the large room one of the large split.
+
+Which room: the *typical* one of its split, by a rule fixed before any method runs — the room
+whose source-network MAE is the median of the split's rooms (the lower median for an even
+count). ``--validation`` draws the rooms from the held-out validation scenes instead.
+
+Writes ``<out>/ablation.md`` (ours beside the paper's B.2, labelled) and ``ablation.json``, both
+atomically; ``main`` returns the MAE table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+import tempfile
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import jax
+import numpy as np
+
+from experiments import REPO_ROOT, enable_compilation_cache
+from experiments.configs import PRESETS, get_config
+from experiments.sweep import Runner
+from pcal_jax import adapt, io, metrics
+from pcal_jax.methods import get_method
+from pcal_jax.protocols import PROTOCOLS, run_protocol
+
+__all__ = ["LOSSES", "typical_room", "ablate_room", "main"]
+
+PAPER_CSV = Path(__file__).resolve().parent / "paper" / "other_tables.csv"
+PAPER_LABEL = "paper (real data, OmniScenes)"
+PROTOCOL = "offline_10pct"
+# The rows of Table B.2: (row label, method id, the method's hyper-parameter overrides).
+LOSSES: Tuple[Tuple[str, str, dict], ...] = (
+    ("No Adaptation", "no_adaptation", {}),
+    ("Flip", "flip", {}),
+    ("Mask", "mask", {}),
+    ("Photometric", "photometric", {}),
+    ("Pseudo Labelling", "pseudo_label", {}),
+    ("Normal", "ours", {"stretch_weight": 0.0, "chamfer_weight": 0.0}),
+    ("Stretch", "ours", {"chamfer_weight": 0.0, "normal_weight": 0.0}),
+    ("Chamfer", "ours", {"stretch_weight": 0.0, "normal_weight": 0.0}),
+    ("Ours (all three)", "ours", {}),
+)
+# Our split -> the paper's room of the same kind (task column of other_tables.csv).
+ROOMS = (("target", "Room 5 (dataset shift)", "loss_ablation_room5_offline10pct"),
+         ("large", "Wedding Hall (large scene)", "loss_ablation_weddinghall_offline10pct"))
+
+
+def typical_room(runner: Runner, split) -> Tuple[int, Dict[int, float]]:
+    """The room of ``split`` with the median source-network MAE, and every room's MAE."""
+    source = adapt.make_adapter(get_method("no_adaptation"), runner.model, runner.config.adapt).init(runner.variables)
+    pred = np.concatenate([np.asarray(runner.predict(source, split.images[i:i + 8]))
+                           for i in range(0, len(split.images), 8)])
+    per_image = np.asarray(metrics.batch_depth_metrics(pred, split.depths)["MAE"])
+    rooms = {int(r): float(per_image[split.scene_ids == r].mean()) for r in np.unique(split.scene_ids)}
+    order = sorted(rooms, key=lambda r: (rooms[r], r))
+    return order[(len(order) - 1) // 2], rooms
+
+
+def ablate_room(runner: Runner, split, room: int, *, seed: int = 0) -> Dict[str, float]:
+    """MAE on ``room``'s held-out images after offline adaptation with each row of ``LOSSES``."""
+    index = np.flatnonzero(split.scene_ids == room)
+    images, depths, scenes = split.images[index], split.depths[index], split.scene_ids[index]
+    config = PROTOCOLS[PROTOCOL].adapt_config(runner.config.adapt)
+    source = runner.splits["source_train"]
+    out = {}
+    for label, name, params in LOSSES:
+        method = get_method(name, params)
+        adapter = adapt.make_adapter(method, runner.model, config)
+        result = run_protocol(adapter.step, runner.predict, adapter.init(runner.variables), images, scenes,
+                              PROTOCOLS[PROTOCOL], config, requires=method.requires, depths=depths,
+                              source_images=source.images, source_depths=source.depths, seed=seed)
+        scores = metrics.aggregate(metrics.batch_depth_metrics(result.predictions, depths[result.eval_indices]))
+        out[label] = scores["MAE"]
+    return out
+
+
+def paper_table() -> Dict[str, Dict[str, float]]:
+    """Table B.2's MAE: task -> row label -> value."""
+    table: Dict[str, Dict[str, float]] = {}
+    with open(PAPER_CSV, newline="") as f:
+        for row in csv.DictReader(f):
+            if row["table"] == "B.2" and row["metric"] == "MAE":
+                table.setdefault(row["task"], {})[row["method"]] = float(row["value"])
+    return table
+
+
+def markdown(ours: Dict[str, Dict[str, float]], rooms: Dict[str, int], preset: str) -> str:
+    paper = paper_table()
+    header = ["loss"] + [f"ours: {split} room {rooms[split]}" for split, _, _ in ROOMS] + \
+             [f"{PAPER_LABEL}: {name}" for _, name, _ in ROOMS]
+    lines = [f"# Loss ablation (Table B.2), preset `{preset}`", "",
+             f"MAE after offline adaptation on 10 % of one room's images (N_aug = 10), evaluated on the rest. "
+             f"Bold: best per column. The paper's columns are its own numbers on real data, for trends only.", "",
+             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    columns = [ours[split] for split, _, _ in ROOMS] + [paper.get(task, {}) for _, _, task in ROOMS]
+    best = [min(c.values()) if c else None for c in columns]
+    for label, _, _ in LOSSES:
+        cells = []
+        for column, top in zip(columns, best):
+            value = column.get(label)
+            cells.append("–" if value is None else (f"**{value:.4f}**" if value == top else f"{value:.4f}"))
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, float]]:
+    parser = argparse.ArgumentParser(prog="python -m experiments.ablation", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--preset", default="default", help=" | ".join(PRESETS))
+    parser.add_argument("--out", help="output folder (default: results/ablation-<preset>)")
+    parser.add_argument("--validation", action="store_true", help="rooms of the held-out validation scenes")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true")
+    args = parser.parse_args(argv)
+    if args.preset not in PRESETS:
+        raise SystemExit(f"error: unknown preset {args.preset!r}; valid presets: {', '.join(PRESETS)}")
+    config = get_config(args.preset)
+    out = Path(args.out) if args.out else REPO_ROOT / "results" / f"ablation-{args.preset}"
+    enable_compilation_cache()
+    runner = Runner(config, Path(tempfile.gettempdir()), progress=not args.no_progress, validation=args.validation)
+    table: Dict[str, Dict[str, float]] = {}
+    rooms: Dict[str, int] = {}
+    for split_name, paper_name, _ in ROOMS:
+        split = runner.splits[split_name]
+        rooms[split_name], source_mae = typical_room(runner, split)
+        print(f"{split_name}: room {rooms[split_name]} (source MAE {source_mae[rooms[split_name]]:.3f}, the median "
+              f"of {len(source_mae)} rooms) plays {paper_name}", flush=True)
+        table[split_name] = ablate_room(runner, split, rooms[split_name], seed=args.seed)
+    text = markdown(table, rooms, config.preset)
+    io.atomic_write_text(out / "ablation.md", text)
+    io.atomic_write_json(out / "ablation.json", {"preset": config.preset, "rooms": rooms, "mae": table,
+                                                 "validation": args.validation, "seed": args.seed,
+                                                 "jax_version": jax.__version__})
+    print(text)
+    print(f"wrote {out / 'ablation.md'}")
+    return table
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
+    sys.exit(0)

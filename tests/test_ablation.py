@@ -1,0 +1,53 @@
+"""The loss ablation (Table B.2) end to end on the smoke preset, against direct computations."""
+
+import json
+
+import numpy as np
+import pytest
+
+from experiments import ablation
+from pcal_jax import adapt, metrics
+from pcal_jax.methods import get_method
+from pcal_jax.protocols import split_scene
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ablation")
+    patch = pytest.MonkeyPatch()
+    # Two rows keep it short: the source network, and one of our losses alone.
+    patch.setattr(ablation, "LOSSES", (("No Adaptation", "no_adaptation", {}),
+                                       ("Normal", "ours", {"stretch_weight": 0.0, "chamfer_weight": 0.0})))
+    try:
+        table = ablation.main(["--preset", "smoke", "--out", str(out), "--no-progress"])
+    finally:
+        patch.undo()
+    return out, table
+
+
+def test_ablation_writes_ours_beside_the_papers_table(run):
+    out, table = run
+    saved = json.loads((out / "ablation.json").read_text())
+    assert saved["mae"] == table and set(table) == {"target", "large"}
+    text = (out / "ablation.md").read_text()
+    assert "paper (real data, OmniScenes): Room 5" in text and "0.2699" in text  # the paper's Normal, Room 5
+    assert "| Normal |" in text and "| No Adaptation |" in text
+    for room in table.values():
+        assert set(room) == {"No Adaptation", "Normal"} and all(np.isfinite(v) for v in room.values())
+
+
+def test_no_adaptation_row_is_the_source_network_on_the_held_out_images(run):
+    out, table = run
+    saved = json.loads((out / "ablation.json").read_text())
+    runner = ablation.Runner(ablation.get_config("smoke"), out, progress=False)
+    for split_name, room in saved["rooms"].items():
+        split = runner.splits[split_name]
+        room_mae = ablation.typical_room(runner, split)[1]
+        assert room == sorted(room_mae, key=lambda r: (room_mae[r], r))[(len(room_mae) - 1) // 2]
+        index = np.flatnonzero(split.scene_ids == room)
+        _, eval_local = split_scene(len(index), 0.10, np.random.default_rng(0))  # the protocol's own split rule
+        source = adapt.make_adapter(get_method("no_adaptation"), runner.model, runner.config.adapt).init(
+            runner.variables)
+        pred = np.asarray(runner.predict(source, split.images[index[eval_local]]))
+        expected = metrics.aggregate(metrics.batch_depth_metrics(pred, split.depths[index[eval_local]]))["MAE"]
+        np.testing.assert_allclose(table[split_name]["No Adaptation"], expected, rtol=1e-5)
