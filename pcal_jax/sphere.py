@@ -18,7 +18,7 @@ stack of range maps. A 3-D panorama is always one (H, W, C) image — a (B, H, W
 depth maps passed to ``flip`` or ``rotate`` would be read as one image with W channels, so
 give such a stack a channel axis, (B, H, W, 1), or vmap.
 
-Input checks (issue #20: bad input never yields a silent wrong answer). Shapes and dtypes
+Input checks (bad input never yields a silent wrong answer). Shapes and dtypes
 are checked always (at trace time, so under ``jax.jit`` too). Values — NaN, negative
 ranges, a matrix that is not a rotation — can only be checked on concrete arrays: they are
 checked when a function is called eagerly, and *not* for traced arguments (under

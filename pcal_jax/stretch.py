@@ -12,7 +12,7 @@ Depth maps are stretched with the exact range of the scaled point,
 ``r' = r · sqrt(k² cos² v_src + sin² v_src)``, not the unit-sphere approximation.
 ``k`` may be a traced scalar, so a vmapped batch can use a different k per sample.
 
-Input checks (issue #20): k must be a real number (a string, bool, None or complex value is
+Input checks: k must be a real number (a string, bool, None or complex value is
 a TypeError, always) and a scalar (ValueError, always); k <= 0, NaN or inf is a ValueError
 when k is concrete (an eager call) — under jit or vmap k is not checked: a NaN k passes
 through as NaN pixels, and k <= 0 gives a meaningless (collapsed or upside-down) panorama.

@@ -6,7 +6,7 @@ at t in the source camera frame with orientation R, so a source point p has coor
 ``stretch.stretch_transform(k)``), which the formulas below never assume orthonormal
 except where a function says so.
 
-Input checks (issue #20), as in ``sphere``: shapes and dtypes always (at trace time, so
+Input checks, as in ``sphere``: shapes and dtypes always (at trace time, so
 under jit too); values only when a function is called eagerly. Images are floating point
 ([0, 1] by the project's conventions): an integer image is a TypeError. A pose's
 ``rotation`` must be (3, 3) and ``translation`` (3,) (always); eagerly, both must be finite
@@ -196,7 +196,8 @@ def backward_warp(image: Array, depth: Array, rotation: Array, translation: Arra
       image: (H, W, C) source image, floating point (TypeError otherwise).
       depth: (H, W) range map of the *new* camera; 0 marks an invalid pixel. Negative, NaN
         or infinite ranges are a ValueError — checked when called eagerly; under jit they
-        are not checked, fail ``depth > 0`` and come out as invalid pixels.
+        are not checked: a negative or NaN range fails ``depth > 0`` and comes out as an
+        invalid pixel, an infinite one as NaN.
       rotation, translation: pose of the new camera in the source frame, (3, 3) and (3,);
         the rotation may be any invertible map. Non-finite values or a singular map are a
         ValueError, checked when called eagerly (under jit a NaN pose gives NaN pixels).

@@ -13,6 +13,7 @@ import pytest
 from pcal_jax import io
 from pcal_jax.checkpoint import (
     ArchitectureMismatchError,
+    NonFiniteWeightsError,
     check_architecture,
     default_checkpoint_path,
     load_checkpoint,
@@ -131,3 +132,50 @@ def test_check_architecture_accepts_the_model_own_variables(smoke_variables):
     assert default_checkpoint_path("default").name == "source_default.msgpack"
     with pytest.raises(KeyError, match="unknown model preset"):
         default_checkpoint_path("nope")
+
+
+# ------------------------------------------------------------------ bad input (issue #20)
+
+
+def _poisoned(variables, value=np.nan):
+    params = flax.core.unfreeze(variables["params"])
+    kernel = np.array(params["pred"]["conv"]["kernel"])
+    kernel.reshape(-1)[3] = value
+    params["pred"]["conv"]["kernel"] = jnp.asarray(kernel)
+    return {"params": params, "batch_stats": variables["batch_stats"]}
+
+
+@pytest.mark.parametrize("value, counts", [(np.nan, "1 NaN and 0 inf"), (np.inf, "0 NaN and 1 inf")])
+def test_save_refuses_non_finite_weights(tmp_path, smoke_variables, value, counts):
+    bad = _poisoned(smoke_variables, value)
+    path = tmp_path / "nan.msgpack"
+    with pytest.raises(NonFiniteWeightsError, match=rf"variables to save hold non-finite weights: params/pred/conv/kernel .* has {counts}"):
+        save_checkpoint(path, bad, SMOKE)
+    assert issubclass(NonFiniteWeightsError, ValueError)
+    assert not path.exists() and not metadata_path(path).exists()
+    # Several bad leaves: the first (params first) is named, the others counted.
+    stats = jax.tree_util.tree_map(lambda x: jnp.full_like(x, np.nan), bad["batch_stats"])
+    with pytest.raises(ValueError, match=r"params/pred/conv/kernel .*; \d+ more non-finite leaves \(batch_stats/"):
+        save_checkpoint(path, {"params": bad["params"], "batch_stats": stats}, SMOKE)
+
+
+def test_load_refuses_a_file_with_non_finite_weights(tmp_path, smoke_variables):
+    # Write a NaN checkpoint past save_checkpoint's check: the module's own msgpack layer,
+    # with a matching content hash, so only the weight check can catch it.
+    from flax import serialization
+
+    path = tmp_path / "nan.msgpack"
+    save_checkpoint(path, smoke_variables, SMOKE)
+    restored = serialization.msgpack_restore(path.read_bytes())
+    kernel = np.array(restored["variables"]["params"]["pred"]["conv"]["kernel"])
+    kernel.reshape(-1)[0] = np.nan
+    restored["variables"]["params"]["pred"]["conv"]["kernel"] = kernel
+    payload = serialization.to_bytes(restored)
+    path.write_bytes(payload)
+    meta = json.loads(metadata_path(path).read_text())
+    meta["content_sha256"] = io.sha256_bytes(payload)
+    metadata_path(path).write_text(json.dumps(meta))
+    with pytest.raises(NonFiniteWeightsError, match=r"checkpoint .*nan.msgpack hold non-finite weights: params/pred/conv/kernel .* has 1 NaN"):
+        load_checkpoint(path)
+    with pytest.raises(ValueError, match="non-finite"):
+        load_checkpoint(path, config=SMOKE)

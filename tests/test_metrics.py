@@ -166,3 +166,35 @@ def test_format_table_lists_rows_and_ratio():
     lines = text.splitlines()
     assert lines[0].split()[:2] == ["split", "MAE"] and lines[-1].split()[0] == "target"
     assert lines[-1].split()[-1] == "2.00"
+
+
+# ------------------------------------------------------------------ bad input (issue #20)
+
+
+def test_a_nan_prediction_makes_every_metric_nan(jitted):
+    # Before: MAE etc. NaN but delta1..3 finite (the NaN pixel counted as a miss): a mixed result.
+    pred, gt = _hand_made()
+    pred = pred.copy()
+    selected = np.argwhere(gt > 0)[5]
+    pred[tuple(selected)] = np.nan
+    mask = np.ones(gt.shape, bool)
+    for legacy in (False, True):
+        for m in (depth_metrics(pred, gt, legacy_unifuse_clamp=legacy), jitted[legacy](pred, gt, mask)):
+            assert all(np.isnan(float(m[n])) for n in METRIC_NAMES), {n: float(m[n]) for n in METRIC_NAMES}
+    batch = batch_depth_metrics(np.stack([pred, _hand_made(1)[0]]), np.stack([gt, _hand_made(1)[1]]))
+    assert all(np.isnan(float(batch[n][0])) and np.isfinite(float(batch[n][1])) for n in METRIC_NAMES)
+    agg = aggregate([batch])
+    assert all(np.isnan(agg[n]) for n in METRIC_NAMES)
+    # A NaN where nothing is selected (gt = 0 or outside valid) changes nothing.
+    clean = depth_metrics(_hand_made()[0], gt)
+    hole = tuple(np.argwhere(gt == 0)[0])
+    p2 = _hand_made()[0].copy()
+    p2[hole] = np.nan
+    masked = depth_metrics(p2, gt)
+    for n in METRIC_NAMES:
+        assert float(masked[n]) == float(clean[n]), n
+    valid = mask.copy()
+    valid[tuple(selected)] = False
+    p3 = _hand_made()[0].copy()
+    p3[tuple(selected)] = np.nan
+    assert all(np.isfinite(float(depth_metrics(p3, gt, valid=valid)[n])) for n in METRIC_NAMES)

@@ -1,5 +1,7 @@
 """Geometry core against hand-derived values and brute force (DESIGN.md §2 conventions)."""
 
+import re
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -153,3 +155,115 @@ def test_jitted_functions_do_not_retrace():
     image = jnp.ones((H, W, 3))
     rotated(image, 0.1)
     rotated(image * 2, 0.5)  # same shapes, new values: no second trace
+
+
+# ------------------------------------------------------------------ bad input (issue #20)
+
+
+def test_flip_mirrors_each_panorama_of_a_batch():
+    batch = jax.random.uniform(jax.random.PRNGKey(5), (3, H, W, 3))
+    out = sphere.flip(batch)
+    for i in range(3):
+        np.testing.assert_array_equal(out[i], sphere.flip(batch[i]))
+        np.testing.assert_array_equal(out[i], batch[i, :, ::-1])  # mirrored, not upside down
+    np.testing.assert_array_equal(jax.jit(sphere.flip)(batch), out)
+    for shape in ((W,), (1, 2, H, W, 3)):
+        with pytest.raises(ValueError, match=r"flip: pano must be .*\(H, W, C\).*got shape " + re.escape(str(shape))):
+            sphere.flip(jnp.zeros(shape))
+
+
+def test_rotate_takes_a_batch_and_refuses_other_ranks():
+    R = sphere.rotation_matrix(0.4, 0.1, -0.2)
+    images = jax.random.uniform(jax.random.PRNGKey(6), (2, H, W, 3))
+    depths = jax.random.uniform(jax.random.PRNGKey(7), (2, H, W, 1), minval=1.0, maxval=4.0)
+    out = sphere.rotate(images, R)
+    out_depth = sphere.rotate(depths, R, mode="nearest")
+    assert out.shape == images.shape and out_depth.shape == depths.shape
+    for i in range(2):
+        np.testing.assert_allclose(out[i], sphere.rotate(images[i], R), atol=1e-6)
+        np.testing.assert_array_equal(out_depth[i, ..., 0], sphere.rotate(depths[i, ..., 0], R, mode="nearest"))
+    for shape in ((W,), (1, 2, H, W, 3)):
+        with pytest.raises(ValueError, match=r"rotate: pano must be .*got shape " + re.escape(str(shape))):
+            sphere.rotate(jnp.zeros(shape), R)
+
+
+def test_depth_to_points_takes_a_stack_and_refuses_other_ranks():
+    depths = jax.random.uniform(jax.random.PRNGKey(8), (3, H, W), minval=0.5, maxval=5.0)
+    points = sphere.depth_to_points(depths)
+    assert points.shape == (3, H, W, 3)
+    for i in range(3):
+        np.testing.assert_array_equal(points[i], sphere.depth_to_points(depths[i]))
+    with pytest.raises(ValueError, match=r"depth_to_points: depth must be a range map \(H, W\).*got shape \(2, 3, 16, 32\)"):
+        sphere.depth_to_points(jnp.ones((2, 3, H, W)))
+    with pytest.raises(ValueError, match=r"got shape \(16,\)"):
+        sphere.depth_to_points(jnp.ones((H,)))
+
+
+@pytest.mark.parametrize("coords", [2, 4])
+def test_points_need_three_coordinates(coords):
+    with pytest.raises(ValueError, match=rf"points_to_pixels: points must be \(\.\.\., 3\).*got shape \(5, {coords}\)"):
+        sphere.points_to_pixels(jnp.ones((5, coords)), H, W)
+    with pytest.raises(ValueError, match=rf"rays_to_lonlat: points must be \(\.\.\., 3\).*\(5, {coords}\)"):
+        sphere.rays_to_lonlat(jnp.ones((5, coords)))
+    with pytest.raises(ValueError, match=r"points must be"):  # static: under jit too
+        jax.jit(sphere.points_to_pixels, static_argnums=(1, 2))(jnp.ones((5, coords)), H, W)
+    with pytest.raises(ValueError, match=r"sample: xy must be \(\.\.\., 2\).*got shape \(5, 3\)"):
+        sphere.sample(jnp.zeros((H, W)), jnp.ones((5, 3)))
+
+
+@pytest.mark.parametrize("bad, what", [(-0.5, "1 negative"), (np.nan, "1 NaN"), (np.inf, r"1 \+inf")])
+def test_depth_to_points_refuses_bad_ranges_eagerly(bad, what):
+    depth = jnp.full((H, W), 2.0).at[3, 4].set(0.0).at[5, 6].set(bad)
+    with pytest.raises(ValueError, match=rf"depth_to_points: depth must be .*>= 0.*got {what}.*first at index \(5, 6\)"):
+        sphere.depth_to_points(depth)
+    with pytest.raises(ValueError, match="depth"):
+        sphere.depth_to_points(np.asarray(depth)[None])  # a stack is checked too
+    # Under jit the value is not checked (documented): no error, the range passes through.
+    points = np.asarray(jax.jit(sphere.depth_to_points)(depth))
+    if np.isnan(bad):
+        assert np.isnan(points[5, 6]).all() and np.isfinite(np.delete(points.reshape(-1, 3), 5 * W + 6, 0)).all()
+    else:
+        np.testing.assert_allclose(points[5, 6], np.asarray(sphere.pixel_rays(H, W))[5, 6] * bad)
+    np.testing.assert_array_equal(points[3, 4], 0.0)  # 0 is a valid "invalid" marker
+
+
+BAD_ROTATIONS = [
+    (np.full((3, 3), np.nan), "must be finite"),
+    (np.eye(3) * 2.0, r"must be a rotation \(orthonormal with det \+1.*max \|RᵀR − I\| = 3"),
+    (np.diag([1.0, 1.0, -1.0]), r"must be a rotation .*det = -1"),  # a reflection
+    (np.zeros((3, 3)), "must be a rotation"),  # singular
+    (np.diag([1.3, 1.3, 1.0]), "must be a rotation"),  # a stretch is not a rotation
+]
+
+
+@pytest.mark.parametrize("rotation, message", BAD_ROTATIONS)
+def test_rotate_refuses_a_matrix_that_is_not_a_rotation_eagerly(rotation, message):
+    image = jax.random.uniform(jax.random.PRNGKey(9), (H, W, 3))
+    with pytest.raises(ValueError, match=r"rotate: rotation " + message):
+        sphere.rotate(image, jnp.asarray(rotation, jnp.float32))
+    # Under jit the values are not checked (documented); a NaN rotation gives NaN pixels.
+    out = jax.jit(sphere.rotate)(image, jnp.asarray(rotation, jnp.float32))
+    assert out.shape == image.shape
+    if np.isnan(rotation).any():
+        assert np.isnan(np.asarray(out)).all()
+
+
+def test_rotate_shape_and_dtype_checks_hold_under_jit():
+    image = jnp.zeros((H, W, 3))
+    for shape in ((3,), (2, 3, 3), (4, 4)):
+        with pytest.raises(ValueError, match=r"rotate: rotation must be a \(3, 3\) matrix, got shape " + re.escape(str(shape))):
+            jax.jit(sphere.rotate)(image, jnp.zeros(shape))
+    # Tolerance: float32 rotations pass, 1e-3 off does not.
+    sphere.rotate(image, sphere.rotation_matrix(2.9, -0.4, 1.3))
+    with pytest.raises(ValueError, match="must be a rotation"):
+        sphere.rotate(image, sphere.rotation_matrix(0.3) * 1.001)
+    # An integer image would come back as floats in [0, 255] (bilinear): refused; nearest is exact.
+    q = (jax.random.uniform(jax.random.PRNGKey(10), (H, W, 3)) * 255).astype(jnp.uint8)
+    R = sphere.rotation_matrix(0.5)
+    with pytest.raises(TypeError, match=r"rotate: pano must be floating point .*got dtype uint8"):
+        sphere.rotate(q, R)
+    with pytest.raises(TypeError, match="uint8"):
+        jax.jit(sphere.rotate)(q, R)
+    nearest = sphere.rotate(q, R, mode="nearest")
+    assert nearest.dtype == jnp.uint8
+    np.testing.assert_array_equal(nearest, sphere.rotate(q.astype(jnp.float32), R, mode="nearest"))

@@ -97,3 +97,62 @@ def test_bad_input():
 def test_stretch_transform_moves_points_like_the_stretch():
     p = jnp.array([1.0, -2.0, 0.5])
     np.testing.assert_allclose(stretch.stretch_transform(1.5) @ p, [1.5, -3.0, 0.5])
+
+
+# ------------------------------------------------------------------ bad input (issue #20)
+
+STRETCHES = {
+    "stretch_image": lambda k: stretch.stretch_image(jnp.ones((H, W, 3)), k),
+    "stretch_depth": lambda k: stretch.stretch_depth(jnp.ones((H, W)), k),
+    "stretch_transform": stretch.stretch_transform,
+}
+
+
+@pytest.mark.parametrize("name", sorted(STRETCHES))
+@pytest.mark.parametrize("k", ["0.5", "abc", None, True, np.bool_(False), 1 + 2j, jnp.array(True), np.array(["1.2"])])
+def test_non_numeric_k_is_a_type_error(name, k):
+    with pytest.raises(TypeError, match=rf"{name}: stretch factor k must be a real number"):
+        STRETCHES[name](k)
+
+
+@pytest.mark.parametrize("name", sorted(STRETCHES))
+@pytest.mark.parametrize("k, shown", [(0.0, "0.0"), (-1.2, "-1.2"), (float("nan"), "nan"), (float("inf"), "inf"),
+                                      (jnp.float32(-0.5), "-0.5")])
+def test_k_must_be_finite_and_positive_when_eager(name, k, shown):
+    with pytest.raises(ValueError, match=rf"{name}: stretch factor k must be finite and > 0, got k = {shown}"):
+        STRETCHES[name](k)
+
+
+def test_k_values_are_not_checked_under_jit_or_vmap():
+    image, depth = smooth_image(), jnp.full((H, W), 2.0)
+    # Documented: a NaN k passes through as NaN; k <= 0 gives a meaningless panorama, no error.
+    assert np.isnan(np.asarray(jax.jit(stretch.stretch_image)(image, jnp.nan))).all()
+    assert np.isnan(np.asarray(jax.jit(stretch.stretch_depth)(depth, jnp.nan))).all()
+    assert np.isnan(np.asarray(jax.jit(stretch.stretch_transform)(jnp.nan))[:2, :2].diagonal()).all()
+    assert jax.jit(stretch.stretch_image)(image, 0.0).shape == image.shape
+    out = jax.vmap(stretch.stretch_depth, in_axes=(None, 0))(depth, jnp.array([1.0, -1.0]))
+    assert out.shape == (2, H, W)
+    # Static checks hold under jit: type and rank.
+    with pytest.raises(ValueError, match="scalar"):
+        jax.jit(stretch.stretch_transform)(jnp.ones(2))
+    with pytest.raises(TypeError, match="real number"):
+        jax.jit(stretch.stretch_image)(image, jnp.array(True))
+
+
+def test_stretch_transform_refuses_a_vector_k():
+    # Before: diag of a (3, 2) stack silently returned a 2-vector.
+    with pytest.raises(ValueError, match=r"stretch_transform: stretch factor k must be a scalar .*got shape \(2,\)"):
+        stretch.stretch_transform(jnp.array([1.2, 0.8]))
+    np.testing.assert_array_equal(stretch.stretch_transform(2), np.diag([2.0, 2.0, 1.0]))  # integers are numbers
+
+
+@pytest.mark.parametrize("bad, what", [(-0.5, "1 negative"), (np.nan, "1 NaN"), (np.inf, r"1 \+inf")])
+def test_stretch_depth_refuses_bad_ranges_eagerly(bad, what):
+    depth = jnp.full((H, W), 3.0).at[:, 10:20].set(0.0).at[4, 30].set(bad)
+    with pytest.raises(ValueError, match=rf"stretch_depth: depth must be a range map .*>= 0 \(0 marks an invalid pixel\), got {what}.*\(4, 30\)"):
+        stretch.stretch_depth(depth, 1.2)
+    # Under jit it is not checked (documented): no error; a negative/NaN pixel counts as invalid.
+    out = np.asarray(jax.jit(stretch.stretch_depth)(depth, 1.0))
+    assert out.shape == (H, W)
+    if not np.isinf(bad):
+        assert out[4, 30] == 0.0

@@ -136,3 +136,108 @@ def test_fill_holes_keeps_valid_pixels_and_fills_from_neighbours():
     assert 0.25 <= float(out[0, 31, 0]) <= 0.75
     # Nothing valid: nothing to fill from, zeros.
     assert float(jnp.abs(warp.fill_holes(image, jnp.zeros((16, 32), bool))).max()) == 0.0
+
+
+# ------------------------------------------------------------------ bad input (issue #20)
+
+
+def test_integer_images_are_refused():
+    image, depth = render(np.zeros(3), height=16, width=32)
+    q = (image * 255).astype(jnp.uint8)  # would quantise the splat weights: a shrunken valid mask
+    R, t = sphere.rotation_matrix(0.3), jnp.array([0.1, 0.0, 0.0])
+    with pytest.raises(TypeError, match=r"synthesize_view: image must be floating point .*got dtype uint8"):
+        warp.synthesize_view(q, depth, R, t)
+    with pytest.raises(TypeError, match="uint8"):  # static: under jit too
+        jax.jit(warp.synthesize_view)(q, depth, R, t)
+    with pytest.raises(TypeError, match=r"backward_warp: image must be floating point .*got dtype int32"):
+        warp.backward_warp(q.astype(jnp.int32), depth, R, t)
+    valid = jnp.ones((16, 32), bool)
+    with pytest.raises(TypeError, match=r"fill_holes: image must be floating point .*got dtype uint8"):
+        warp.fill_holes(q, valid)
+    with pytest.raises(TypeError, match=r"fill_holes: valid must be a boolean mask, got dtype float32"):
+        warp.fill_holes(image, valid.astype(jnp.float32))
+
+
+@pytest.mark.parametrize("bad, what", [(-1.0, "1 negative"), (np.nan, "1 NaN"), (np.inf, r"1 \+inf")])
+def test_bad_ranges_are_refused_eagerly(bad, what):
+    image, depth = render(np.zeros(3), height=16, width=32)
+    R, t = sphere.rotation_matrix(0.3), jnp.array([0.1, 0.2, 0.0])
+    broken = depth.at[0, 0].set(0.0).at[5, 7].set(bad)  # 0 is fine: it marks an invalid pixel
+    with pytest.raises(ValueError, match=rf"synthesize_view: depth must be a range map .*>= 0.*got {what}.*\(5, 7\)"):
+        warp.synthesize_view(image, broken, R, t)
+    with pytest.raises(ValueError, match=rf"backward_warp: depth must be .*got {what}"):
+        warp.backward_warp(image, broken, R, t)
+    # Under jit nothing is checked (documented): no error. synthesize_view does not splat the
+    # pixel (a NaN/inf one may also blank or NaN the pixels it lands on); backward_warp marks a
+    # negative/NaN range invalid and gives NaN for +inf.
+    _, _, clean_valid = jax.jit(warp.synthesize_view)(image, depth.at[0, 0].set(0.0), R, t)
+    out_image, out_depth, valid = jax.jit(warp.synthesize_view)(image, broken, R, t)
+    assert out_image.shape == image.shape and valid.shape == depth.shape
+    leaked = np.isnan(np.asarray(out_image)).any() or np.isnan(np.asarray(out_depth)).any()
+    assert leaked or int(valid.sum()) <= int(clean_valid.sum())
+    warped, bw_valid = jax.jit(warp.backward_warp)(image, broken, R, t)
+    if np.isinf(bad):
+        assert np.isnan(np.asarray(warped[5, 7])).all()
+    else:
+        assert not bool(bw_valid[5, 7]) and float(jnp.abs(warped[5, 7]).max()) == 0.0
+
+
+BAD_MAPS = [
+    (np.full((3, 3), np.nan), "rotation must be finite"),
+    (np.diag([1.0, np.inf, 1.0]), "rotation must be finite"),
+    (np.zeros((3, 3)), "rotation must be an invertible linear map, got a singular matrix"),
+    (np.array([[1.0, 0, 0], [0, 1, 0], [1, 1, 0]]), "rotation must be an invertible linear map"),  # rank 2
+]
+
+
+@pytest.mark.parametrize("rotation, message", BAD_MAPS)
+def test_non_finite_or_singular_maps_are_refused_eagerly(rotation, message):
+    image, depth = render(np.zeros(3), height=16, width=32)
+    rotation = jnp.asarray(rotation, jnp.float32)
+    t = jnp.zeros(3)
+    with pytest.raises(ValueError, match="synthesize_view: " + message):
+        warp.synthesize_view(image, depth, rotation, t)
+    with pytest.raises(ValueError, match="backward_warp: " + message):
+        warp.backward_warp(image, depth, rotation, t)
+    with pytest.raises(ValueError, match="transform_points: " + message):
+        warp.transform_points(jnp.ones((4, 3)), rotation, t)
+    # Under jit the values are not checked (documented): no error; a NaN map poisons the result.
+    _, _, valid = jax.jit(warp.synthesize_view)(image, depth, rotation, t)
+    warped, _ = jax.jit(warp.backward_warp)(image, depth, rotation, t)
+    moved = jax.jit(warp.transform_points)(jnp.ones((4, 3)), rotation, t)
+    if np.isnan(np.asarray(rotation)).all():
+        assert not bool(valid.any())  # documented: every pixel invalid
+        assert np.isnan(np.asarray(warped)).any() and np.isnan(np.asarray(moved)).all()
+
+
+def test_pose_translation_and_points_are_checked():
+    image, depth = render(np.zeros(3), height=16, width=32)
+    R = sphere.rotation_matrix(0.2)
+    with pytest.raises(ValueError, match=r"synthesize_view: translation must be finite"):
+        warp.synthesize_view(image, depth, R, jnp.array([0.0, np.nan, 0.0]))
+    with pytest.raises(ValueError, match=r"backward_warp: translation must be finite"):
+        warp.backward_warp(image, depth, R, jnp.array([np.inf, 0.0, 0.0]))
+    with pytest.raises(ValueError, match=r"transform_points: translation must be \(3,\), got shape \(4, 3\)"):
+        warp.transform_points(jnp.ones((4, 3)), R, jnp.zeros((4, 3)))
+    with pytest.raises(ValueError, match=r"transform_points: rotation must be \(3, 3\), got shape \(3,\)"):
+        warp.transform_points(jnp.ones((4, 3)), jnp.ones(3), jnp.zeros(3))
+    with pytest.raises(ValueError, match=r"transform_points: points must be \(\.\.\., 3\).*got shape \(4, 2\)"):
+        warp.transform_points(jnp.ones((4, 2)), R, jnp.zeros(3))
+    with pytest.raises(ValueError, match=r"backward_warp: rotation must be \(3, 3\)"):  # static: under jit too
+        jax.jit(warp.backward_warp)(image, depth, jnp.eye(4), jnp.zeros(3))
+
+
+def test_non_rigid_invertible_maps_are_accepted():
+    # The view transform is any invertible map: a stretch diag(k, k, 1) (the losses' stretch
+    # views) and a reflection are not rotations, and stay allowed.
+    image, depth = render(np.zeros(3), height=16, width=32)
+    points = sphere.depth_to_points(depth)
+    for m in (stretch_matrix(1.3), stretch_matrix(0.64), jnp.diag(jnp.array([1.0, -1.0, 1.0]))):
+        np.testing.assert_array_equal(warp.transform_points(points, m, jnp.zeros(3)), points @ m)
+        _, _, valid = warp.synthesize_view(image, depth, m, jnp.zeros(3))
+        assert bool(valid.any())
+        warp.backward_warp(image, depth, m, jnp.zeros(3))
+
+
+def stretch_matrix(k):
+    return jnp.diag(jnp.array([k, k, 1.0], jnp.float32))
