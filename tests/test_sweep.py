@@ -226,7 +226,8 @@ def test_the_results_reader_names_an_edited_line(tmp_path):
 
 def test_two_shards_in_parallel_make_the_unsharded_cells_and_tables(tmp_path):
     base = [sys.executable, "-m", "experiments.sweep", "--preset", "smoke", "--no-progress",
-            "--methods", "no_adaptation,flip", "--shifts", "dataset_shift,gamma", "--protocols", "online"]
+            "--methods", "no_adaptation", "--shifts", "dataset_shift,gamma,small_scene,rotation",
+            "--protocols", "online"]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     whole, sharded = tmp_path / "whole", tmp_path / "sharded"
     procs = [subprocess.Popen(base + ["--out", str(whole)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
@@ -237,7 +238,7 @@ def test_two_shards_in_parallel_make_the_unsharded_cells_and_tables(tmp_path):
         assert proc.wait(timeout=900) == 0, proc.stderr.read().decode()[-2000:]
     shard_files = sorted(p.name for p in sharded.glob("cells*.jsonl"))
     assert shard_files == ["cells.shard-0-of-2.jsonl", "cells.shard-1-of-2.jsonl"]
-    assert [len(_lines(sharded / name)) for name in shard_files] == [2, 2]
+    assert [len(_lines(sharded / name)) for name in shard_files] == [2, 2]  # cells 0, 2 and 1, 3 of the plan
     metrics = ("MAE", "AbsRel", "RMSE", "delta1", "scene_mae", "steps", "config_hash")
     one = {r["cell"]: {m: r[m] for m in metrics} for r in _lines(whole / "cells.jsonl")}
     from experiments import report
