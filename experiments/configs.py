@@ -15,6 +15,8 @@ from typing import Any, Tuple
 from pcal_jax.config import AdaptConfig
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.methods import METHODS
+from pcal_jax.protocols import PROTOCOLS
+from pcal_jax.shifts import SHIFTS
 from pcal_jax.stretch import SceneSizeRule
 from pcal_jax.views import ViewConfig
 
@@ -53,6 +55,24 @@ class SweepConfig:
     # Method hyper-parameter overrides as ("method.field", value) pairs, e.g.
     # (("mask.drop_fraction", 0.2),); the registry's values otherwise.
     method_params: Tuple[Tuple[str, Any], ...] = ()
+
+    def __post_init__(self):
+        for field, valid in (("methods", METHODS), ("shifts", SHIFTS), ("protocols", PROTOCOLS),
+                             ("qualitative_methods", METHODS)):
+            names = getattr(self, field)
+            unknown = [n for n in names if n not in valid]
+            if unknown:
+                raise ValueError(f"SweepConfig.{field}: unknown {', '.join(map(repr, unknown))}; valid: {', '.join(valid)}")
+            if len(set(names)) != len(names):
+                raise ValueError(f"SweepConfig.{field} names one more than once: {names}")
+        for field in ("seeds", "data_seeds"):
+            values = getattr(self, field)
+            if not values or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in values):
+                raise ValueError(f"SweepConfig.{field} must be non-negative integers, got {values!r}")
+            if len(set(values)) != len(values):
+                raise ValueError(f"SweepConfig.{field} names one more than once: {values}")
+        if not isinstance(self.adapt, AdaptConfig):
+            raise TypeError(f"SweepConfig.adapt must be an AdaptConfig, got {type(self.adapt).__name__}")
 
     def replace(self, **changes) -> "SweepConfig":
         return dataclasses.replace(self, **changes)

@@ -85,3 +85,17 @@ def test_override_parses_and_validates_dotted_fields():
         AdaptConfig(batch_size=0)
     with pytest.raises(TypeError, match="finite"):
         AdaptConfig(learning_rate=float("nan"))
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"methods": ("ours", "nope")}, "unknown 'nope'"),
+    ({"shifts": ("fog",)}, "unknown 'fog'"),
+    ({"protocols": ("weekly",)}, "unknown 'weekly'"),
+    ({"methods": ("ours", "ours")}, "more than once"),
+    ({"seeds": (0, -1)}, "non-negative integers"),
+    ({"data_seeds": ()}, "non-negative integers"),
+    ({"seeds": (0, 0)}, "more than once"),
+])
+def test_sweep_config_validates_its_names_and_seeds(change, message):
+    with pytest.raises(ValueError, match=message):
+        get_config("smoke").replace(**change)
