@@ -63,14 +63,12 @@ class SweepConfig:
             unknown = [n for n in names if n not in valid]
             if unknown:
                 raise ValueError(f"SweepConfig.{field}: unknown {', '.join(map(repr, unknown))}; valid: {', '.join(valid)}")
-            if len(set(names)) != len(names):
-                raise ValueError(f"SweepConfig.{field} names one more than once: {names}")
+            _reject_repeats(field, names)
         for field in ("seeds", "data_seeds"):
             values = getattr(self, field)
             if not values or any(isinstance(v, bool) or not isinstance(v, int) or v < 0 for v in values):
                 raise ValueError(f"SweepConfig.{field} must be non-negative integers, got {values!r}")
-            if len(set(values)) != len(values):
-                raise ValueError(f"SweepConfig.{field} names one more than once: {values}")
+            _reject_repeats(field, values)
         if not isinstance(self.adapt, AdaptConfig):
             raise TypeError(f"SweepConfig.adapt must be an AdaptConfig, got {type(self.adapt).__name__}")
 
@@ -79,6 +77,13 @@ class SweepConfig:
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
+
+
+def _reject_repeats(field: str, items: Tuple) -> None:
+    # A repeated name would plan the same cell twice and count it as two seeds.
+    repeated = sorted({str(x) for x in items if items.count(x) > 1})
+    if repeated:
+        raise ValueError(f"SweepConfig.{field} names {', '.join(repeated)} more than once")
 
 
 def get_config(preset: str = "default") -> SweepConfig:

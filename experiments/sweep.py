@@ -79,15 +79,14 @@ def _parse_list(text: Optional[str], valid: Sequence[str], what: str) -> Optiona
     bad = [s for s in items if s not in valid]
     if bad or not items:
         raise SystemExit(f"error: unknown {what} {', '.join(bad) or '(empty)'}; valid {what}: {', '.join(valid)}")
-    _reject_repeats(items, what)
     return items
 
 
-def _reject_repeats(items: Sequence, what: str) -> None:
-    # A repeated name would plan the same cell twice and count it as two seeds.
-    repeated = sorted({str(x) for x in items if list(items).count(x) > 1})
-    if repeated:
-        raise SystemExit(f"error: --{what} names {', '.join(repeated)} more than once")
+def _parse_ints(text: str, flag: str) -> tuple:
+    try:
+        return tuple(int(s) for s in text.split(","))
+    except ValueError:
+        raise SystemExit(f"error: {flag} takes comma-separated integers, got {text!r}") from None
 
 
 def plan_cells(config: SweepConfig) -> List[Cell]:
@@ -116,20 +115,15 @@ def resolve_config(args: argparse.Namespace) -> SweepConfig:
         if parsed is not None:
             changes[field] = parsed
     if args.seeds is not None:
-        try:
-            changes["seeds"] = tuple(int(s) for s in args.seeds.split(","))
-        except ValueError:
-            raise SystemExit(f"error: --seeds takes comma-separated integers, got {args.seeds!r}")
-        _reject_repeats(changes["seeds"], "seeds")
+        changes["seeds"] = _parse_ints(args.seeds, "--seeds")
     if getattr(args, "data_seeds", None) is not None:
-        try:
-            changes["data_seeds"] = tuple(int(s) for s in args.data_seeds.split(","))
-        except ValueError:
-            raise SystemExit(f"error: --data-seeds takes comma-separated integers, got {args.data_seeds!r}")
-        _reject_repeats(changes["data_seeds"], "data-seeds")
+        changes["data_seeds"] = _parse_ints(args.data_seeds, "--data-seeds")
         if not all(0 <= d < VALIDATION_SEED_OFFSET // DATA_SEED_STRIDE for d in changes["data_seeds"]):
             raise SystemExit(f"error: --data-seeds must lie in 0..{VALIDATION_SEED_OFFSET // DATA_SEED_STRIDE - 1}")
-    config = config.replace(**changes)
+    try:  # SweepConfig checks the rest (repeated names, negative seeds)
+        config = config.replace(**changes)
+    except (TypeError, ValueError) as error:
+        raise SystemExit(f"error: {error}") from None
     return apply_overrides(config, getattr(args, "set", None) or ())
 
 
@@ -461,17 +455,14 @@ def apply_overrides(config: SweepConfig, assignments: Sequence[str]) -> SweepCon
             method_changes[name] = text
         else:
             adapt_changes[name] = text
+    parsed = {}
     try:
         adapt_config = override(config.adapt, adapt_changes)
-        for name in method_changes:  # each validated against its method's own fields
+        for name, value in method_changes.items():  # each parsed and validated by its method's own fields
             method, _, field = name.partition(".")
-            get_method(method, {field: method_changes[name]})
+            parsed[name] = getattr(get_method(method, {field: value}).params, field.split(".")[-1])
     except (KeyError, TypeError, ValueError) as error:
         raise SystemExit(f"error: --set: {error.args[0] if error.args else error}")
-    parsed = {}
-    for name, value in method_changes.items():
-        method, _, field = name.partition(".")
-        parsed[name] = getattr(get_method(method, {field: value}).params, field.split(".")[-1])
     return config.replace(adapt=adapt_config, method_params=tuple(sorted(parsed.items())))
 
 

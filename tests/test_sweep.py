@@ -204,6 +204,11 @@ def test_repeated_names_are_an_error(flag, value, repeated):
         sweep.main(["--preset", "smoke", "--dry-run", flag, value])
 
 
+def test_a_negative_seed_is_a_clear_error():
+    with pytest.raises(SystemExit, match="seeds must be non-negative integers"):
+        sweep.main(["--preset", "smoke", "--dry-run", "--seeds", "0,-1"])
+
+
 def test_an_unwritable_out_fails_before_any_work(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
