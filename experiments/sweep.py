@@ -387,13 +387,13 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
                         dataset=args.dataset, data_root=args.data_root, data_split=args.data_split,
                         weights=args.weights)
         planned = {c.id for c in cells}
-        identity = ("config_hash", "data_config_hash", "checkpoint_sha256")
+        identity = ("data_config_hash", "checkpoint_sha256")  # the config hash is checked above
         stale = [cid for cid, rec in done.items()
                  if cid in planned and any(rec.get(k) != runner.provenance[k] for k in identity)]
         if stale:
             raise SystemExit(
-                f"error: {len(stale)} finished cells in {cells_path} were made with another config, data or "
-                f"source network "
+                f"error: {len(stale)} finished cells in {cells_path} were made with other data or "
+                f"another source network "
                 f"(e.g. {stale[0]}); use another --out or --fresh"
             )
         bar = tqdm(todo, desc="cells", unit="cell", disable=args.no_progress, dynamic_ncols=True)

@@ -14,6 +14,7 @@ from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from pcal_jax import stretch, warp
 from pcal_jax.stretch import SceneSize, SceneSizeRule
@@ -93,7 +94,8 @@ def _one_view(key: Array, image: Array, depth: Array, size: SceneSize, sigma: fl
     )
 
 
-_RIGID = SceneSize(jnp.bool_(False), jnp.bool_(False))
+# Neither small nor large: every view a pose warp. NumPy values, so importing makes no device array.
+_RIGID = SceneSize(np.False_, np.False_)
 
 
 def make_views(key: Array, image: Array, depth: Array, config: ViewConfig,
