@@ -22,14 +22,14 @@ import csv
 import sys
 import tempfile
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Optional, Sequence, Tuple
 
 import jax
 import numpy as np
 
 from experiments import REPO_ROOT, enable_compilation_cache
 from experiments.configs import PRESETS, get_config
-from experiments.sweep import Runner
+from experiments.sweep import Runner, source_state
 from pcal_jax import adapt, io, metrics
 from pcal_jax.methods import get_method
 from pcal_jax.protocols import PROTOCOLS, run_protocol
@@ -58,7 +58,7 @@ ROOMS = (("target", "Room 5 (dataset shift)", "loss_ablation_room5_offline10pct"
 
 def typical_room(runner: Runner, split) -> Tuple[int, Dict[int, float]]:
     """The room of ``split`` with the median source-network MAE, and every room's MAE."""
-    source = adapt.make_adapter(get_method("no_adaptation"), runner.model, runner.config.adapt).init(runner.variables)
+    source = source_state(runner)
     pred = np.concatenate([np.asarray(runner.predict(source, split.images[i:i + 8]))
                            for i in range(0, len(split.images), 8)])
     per_image = np.asarray(metrics.batch_depth_metrics(pred, split.depths)["MAE"])
@@ -100,8 +100,8 @@ def markdown(ours: Dict[str, Dict[str, float]], rooms: Dict[str, int], preset: s
     header = ["loss"] + [f"ours: {split} room {rooms[split]}" for split, _, _ in ROOMS] + \
              [f"{PAPER_LABEL}: {name}" for _, name, _ in ROOMS]
     lines = [f"# Loss ablation (Table B.2), preset `{preset}`", "",
-             f"MAE after offline adaptation on 10 % of one room's images (N_aug = 10), evaluated on the rest. "
-             f"Bold: best per column. The paper's columns are its own numbers on real data, for trends only.", "",
+             "MAE after offline adaptation on 10 % of one room's images (N_aug = 10), evaluated on the rest. "
+             "Bold: best per column. The paper's columns are its own numbers on real data, for trends only.", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     columns = [ours[split] for split, _, _ in ROOMS] + [paper.get(task, {}) for _, _, task in ROOMS]
     best = [min(c.values()) if c else None for c in columns]

@@ -36,8 +36,7 @@ import numpy as np
 from experiments import sweep
 from experiments.configs import ONLINE_SHIFTS, get_config
 from pcal_jax import adapt, metrics, views
-from pcal_jax.config import AdaptConfig
-from pcal_jax.methods import METHODS, get_method
+from pcal_jax.methods import METHODS
 from pcal_jax.protocols import method_batch
 
 __all__ = ["main", "trace_variant", "scale_gap", "view_bias"]
@@ -88,7 +87,7 @@ def scale_gap(runner, split) -> Dict[str, float]:
     by the median over valid pixels of gt / prediction; ``median_ratio`` is the median of
     those factors over the images (> 1: the network under-estimates depth).
     """
-    source = _source_state(runner)
+    source = sweep.source_state(runner)
     preds, ratios = [], []
     for start in range(0, len(split.images), 16):  # runner.predict: compiled once per batch shape
         preds.append(np.asarray(runner.predict(source, split.images[start:start + 16])))
@@ -114,7 +113,7 @@ def view_bias(runner, split, adapt_config, *, num_images: int = 24, seed: int = 
     ``{"median_ratio", "q25", "q75"}`` over the pose views (> 1: views are predicted farther
     than the geometry they were rendered from, so consistency pulls D̂ outward).
     """
-    source = _source_state(runner)
+    source = sweep.source_state(runner)
     images = jnp.asarray(split.images[:num_images])
     depth = runner.predict(source, images)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(images))
@@ -129,11 +128,6 @@ def view_bias(runner, split, adapt_config, *, num_images: int = 24, seed: int = 
     ratio = ratio[pose] if pose.any() else np.ones(1)
     return {"median_ratio": float(np.median(ratio)), "q25": float(np.quantile(ratio, 0.25)),
             "q75": float(np.quantile(ratio, 0.75))}
-
-
-def _source_state(runner):
-    """The source network's state (no adaptation), for predictions."""
-    return adapt.make_adapter(get_method("no_adaptation"), runner.model, AdaptConfig()).init(runner.variables)
 
 
 def _scene_batch(split, scene: int, num_images: int):

@@ -25,7 +25,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, NamedTuple, Optional, Sequence
+from typing import List, NamedTuple, Optional, Sequence
 
 import jax
 import numpy as np
@@ -38,7 +38,7 @@ from experiments.report import read_results
 from experiments.pretrain import ensure_source_checkpoint
 from pcal_jax import adapt, io, metrics
 from pcal_jax.checkpoint import load_checkpoint
-from pcal_jax.config import override
+from pcal_jax.config import AdaptConfig, override
 from pcal_jax.data import DATA_PRESETS, load_splits
 from pcal_jax.data.real import CACHE_VERSION, load_real_dataset
 from pcal_jax.methods import METHODS, get_method
@@ -278,6 +278,14 @@ class Runner:
                 metadata={"cell": cell.id},
             )
         return record
+
+
+def source_state(runner) -> adapt.AdaptState:
+    """The source network as an adaptation state (no adaptation), for ``runner.predict``.
+
+    Needs only ``runner.model`` and ``runner.variables``.
+    """
+    return adapt.make_adapter(get_method("no_adaptation"), runner.model, AdaptConfig()).init(runner.variables)
 
 
 def estimate_seconds(cells: Sequence[Cell], config: SweepConfig) -> float:

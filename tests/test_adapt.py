@@ -7,7 +7,7 @@ import pytest
 
 import analytic
 from pcal_jax import adapt, metrics, model as model_lib
-from pcal_jax.config import AdaptConfig, override
+from pcal_jax.config import AdaptConfig
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.methods import METHODS, get_method
 from pcal_jax.protocols import PROTOCOLS, run_protocol

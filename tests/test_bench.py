@@ -496,3 +496,11 @@ def test_remat_section_measures_the_same_gradient_under_each_policy():
     assert all(v is None or v >= 0 for v in result["temp_mb"].values())
     text = network.render_remat([result], presets.bench_presets()["smoke"])
     assert "| dots_saveable |" in text
+
+
+def test_adapt_study_runs_the_online_protocol():
+    """The adapt study (ours, online protocol, M points) on one smoke scene: one step per batch."""
+    row = step.task_adapt({"preset": "smoke", "M": 64, "scenes": 1})
+    batch = lib.knobs(presets.bench_presets()["smoke"].adapt).batch_size
+    assert row["steps"] == -(-row["images"] // batch) and row["skipped"] == 0
+    assert np.isfinite(row["mae"]) and np.isfinite(row["mae_before"]) and row["mae"] != row["mae_before"]

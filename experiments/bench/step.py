@@ -25,8 +25,10 @@ from experiments.bench.timing import (block, compare_outputs, compile_jitted, de
                                       release_freed_heap, reset_peak_rss, running_peak_rss_mb, step_options, timed,
                                       xla_memory)
 from pcal_jax import metrics
+from pcal_jax.adapt import make_predict
 from pcal_jax.data import DATA_PRESETS, load_split
 from pcal_jax.model import make_model
+from pcal_jax.protocols import PROTOCOLS, run_protocol
 
 # ------------------------------------------------------------------------------ tasks
 
