@@ -16,6 +16,14 @@ the ground truth's mean::
 is one global scale per image: the MAE as it is, after scaling each prediction by the median
 ratio ground truth / prediction (the scale oracle), and the median of that ratio.
 
+``--gap-anatomy RESULTS`` splits the no-adaptation gap of every online shift of a finished
+sweep (its ``no_adaptation`` and ``bn_stats`` cells), per target data set and pooled, into
+the share that re-estimating BatchNorm statistics closes (appearance), the share a per-image
+scale oracle closes (scale), and the rest (shape); the gap is the MAE above the source
+network's in-domain MAE (``source_val``)::
+
+    python -m experiments.diagnose --gap-anatomy results/default
+
 ``--split`` takes a split as it is (``source_val`` = in domain); ``--shift`` applies a domain
 shift (``pcal_jax.shifts``) to the target splits. ``--validation`` uses the held-out target
 scenes of ``experiments.sweep --validation``. Nothing is written; ``main`` returns the numbers.
@@ -35,11 +43,12 @@ import numpy as np
 
 from experiments import sweep
 from experiments.configs import ONLINE_SHIFTS, get_config
+from experiments.report import read_results
 from pcal_jax import adapt, metrics, views
 from pcal_jax.methods import METHODS
 from pcal_jax.protocols import method_batch
 
-__all__ = ["main", "trace_variant", "scale_gap", "view_bias"]
+__all__ = ["main", "trace_variant", "scale_gap", "view_bias", "gap_anatomy", "gap_anatomy_markdown"]
 
 
 def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, depths: np.ndarray, *,
@@ -103,6 +112,49 @@ def scale_gap(runner, split) -> Dict[str, float]:
     return {"MAE": mae, "MAE_scaled": mae_scaled, "median_ratio": float(np.median(ratios))}
 
 
+def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
+    """Per online shift and target data set (and pooled): where the no-adaptation gap lies.
+
+    ``records``: a sweep's cells (``experiments.report.read_results``); the online
+    ``no_adaptation`` and ``bn_stats`` cells of adaptation seed ``seed`` are used. Returns rows
+    ``{"shift", "dataset", "MAE_source", "MAE", "gap", "appearance", "scale", "shape"}``:
+    gap = MAE − MAE_source (in domain); appearance = (MAE − MAE of bn_stats) / gap; scale =
+    (MAE − MAE with a per-image scale oracle) / gap; shape = 1 − appearance − scale (the two
+    closed shares can overlap, so shape is a remainder, not a measurement).
+    """
+    in_domain = scale_gap(runner, runner.splits["source_val"])["MAE"]
+    cells = {(r["shift"], r["method"]): r for r in records
+             if r["protocol"] == "online" and r["seed"] == seed and not r.get("data_seed")}
+    rows = []
+    for shift in ONLINE_SHIFTS:
+        none, bn = cells.get((shift, "no_adaptation")), cells.get((shift, "bn_stats"))
+        if none is None or bn is None:
+            continue
+        split = runner.shifted(shift, seed)
+        names = list(none.get("per_dataset") or {})
+        for name in ["aggregated"] + names:
+            subset = split if name == "aggregated" else split.subset(split.dataset_ids == split.dataset_names.index(name))
+            oracle = scale_gap(runner, subset)
+            bn_mae = bn["MAE"] if name == "aggregated" else bn["per_dataset"][name]["MAE"]
+            gap = oracle["MAE"] - in_domain
+            share = (lambda x: x / gap) if gap > 0 else (lambda x: float("nan"))
+            appearance, scale = share(oracle["MAE"] - bn_mae), share(oracle["MAE"] - oracle["MAE_scaled"])
+            rows.append({"shift": shift, "dataset": name, "MAE_source": in_domain, "MAE": oracle["MAE"], "gap": gap,
+                         "appearance": appearance, "scale": scale, "shape": 1.0 - appearance - scale,
+                         "median_ratio": oracle["median_ratio"]})
+    return rows
+
+
+def gap_anatomy_markdown(rows: Sequence[dict]) -> str:
+    """``gap_anatomy``'s rows as a markdown table."""
+    lines = ["| shift | data set | MAE (no adaptation) | gap over in-domain | appearance (bn_stats) | scale (oracle) "
+             "| shape (rest) | median gt / pred |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['shift']} | {r['dataset']} | {r['MAE']:.3f} | {r['gap']:+.3f} | {100 * r['appearance']:+.0f} % "
+                     f"| {100 * r['scale']:+.0f} % | {100 * r['shape']:+.0f} % | {r['median_ratio']:.2f} |")
+    return "\n".join(lines)
+
+
 def view_bias(runner, split, adapt_config, *, num_images: int = 24, seed: int = 1) -> Dict[str, float]:
     """How far the source network predicts its synthetic views from the geometry they show.
 
@@ -162,6 +214,9 @@ def parse_args(argv: Optional[Sequence[str]] = None) -> argparse.Namespace:
     parser.add_argument("--view-bias", action="store_true",
                         help="print, per split, the median ratio of the source network's prediction on its "
                              "synthetic views to the geometry they were rendered from")
+    parser.add_argument("--gap-anatomy", metavar="RESULTS", type=Path,
+                        help="split the no-adaptation gap of a finished sweep in RESULTS into appearance, scale "
+                             "and shape shares, per target data set")
     parser.add_argument("--no-progress", action="store_true")
     return parser.parse_args(argv)
 
@@ -186,6 +241,16 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, List[float
             g = gaps[name]
             print(f"{name:16s} {g['MAE']:6.3f}   {g['MAE_scaled']:6.3f}              {g['median_ratio']:6.3f}")
         return gaps
+    if args.gap_anatomy is not None:
+        records = list(read_results(args.gap_anatomy).values())
+        if not records:
+            raise SystemExit(f"error: no finished cells in {args.gap_anatomy}")
+        rows = gap_anatomy(runner, records, seed=args.seed)
+        if not rows:
+            raise SystemExit(f"error: {args.gap_anatomy} has no online no_adaptation + bn_stats cells of seed {args.seed}")
+        print(f"in-domain MAE (source_val): {rows[0]['MAE_source']:.3f}")
+        print(gap_anatomy_markdown(rows))
+        return {"gap_anatomy": rows}
     if args.view_bias:
         names = [args.split] if args.split else ["source_val", "target", "large", "small"]
         print("split          view / geometry scale: median   (quartiles)")

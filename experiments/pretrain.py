@@ -101,7 +101,7 @@ class TrainConfig:
 
     model: str = "default"
     data: str = "default"
-    steps: int = 2000
+    steps: int = 3000
     batch_size: int = 8
     learning_rate: float = 2e-3
     warmup_steps: int = 100
@@ -111,8 +111,8 @@ class TrainConfig:
     loss: str = "l1"
     yaw_augment: bool = True
     flip_augment: bool = True
-    color_augment_prob: float = 0.5
-    color_jitter: float = 0.2
+    color_augment_prob: float = 0.8
+    color_jitter: float = 0.3
     eval_every: int = 400
     log_every: int = 50
     eval_batch_size: int = 16
@@ -459,7 +459,7 @@ def checkpoint_metadata(config: TrainConfig) -> Dict[str, Any]:
     data_config = DATA_PRESETS[config.data]
     return {
         "preset_model": config.model,
-        "data_config": dataclasses.asdict(data_config),
+        "data_config": json.loads(json.dumps(dataclasses.asdict(data_config))),  # as the file gives it back
         "data_config_hash": io.config_hash({"config": dataclasses.asdict(data_config), "version": DATA_VERSION}),
         "train_config": dataclasses.asdict(config),
         "train_config_hash": _train_config_hash(config),

@@ -151,33 +151,102 @@ def _ordered(rows: Mapping[str, dict], order: Sequence[str]) -> Dict[str, dict]:
     return {m: rows[m] for m in order if m in rows}
 
 
-def tables_markdown(records: Sequence[Mapping]) -> str:
-    """The whole ``tables.md`` text."""
+# The paper's data set names (depth_tables.csv) of our target domains (pcal_jax.data.domains).
+PAPER_DATASETS = {"aggregated": "aggregated", "stanford": "Stanford2D3D", "omniscenes": "OmniScenes"}
+_PAPER_LABELS = {
+    "aggregated": PAPER_LABEL,
+    "stanford": "paper (real data: Stanford 2D-3D-S)",
+    "omniscenes": "paper (real data: OmniScenes, turtlebot)",
+}
+
+
+def dataset_names(records: Sequence[Mapping]) -> List[str]:
+    """The target data sets the records break down by (``per_dataset``): the paper's two in its
+    order, then any other by name (so merged shards give the same tables as one run)."""
+    names = {name for r in records for name in (r.get("per_dataset") or {})}
+    known = [n for n in PAPER_DATASETS if n in names]  # the paper's order; never the records' order
+    return known + sorted(names - set(known))
+
+
+def dataset_records(records: Sequence[Mapping], name: str) -> List[dict]:
+    """The records restricted to one target data set: its metrics, images and rooms only."""
+    out = []
+    for r in records:
+        part = (r.get("per_dataset") or {}).get(name)
+        if part is None:
+            continue
+        rooms = set(part["rooms"])
+        out.append({**r, **{m: part[m] for m in METRIC_NAMES}, "num_images": part["num_images"],
+                    "scene_mae": {k: v for k, v in (r.get("scene_mae") or {}).items() if k in rooms}})
+    return out
+
+
+def _kendall_tau(a: Sequence[float], b: Sequence[float]) -> float:
+    """Kendall's τ-b of two equally long score lists (ties counted as neither)."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    i, j = np.triu_indices(len(a), k=1)
+    da, db = np.sign(a[i] - a[j]), np.sign(b[i] - b[j])
+    n0 = len(i)
+    ta, tb = np.sum(da == 0), np.sum(db == 0)
+    denominator = np.sqrt((n0 - ta) * (n0 - tb))
+    return float(np.sum(da * db) / denominator) if denominator > 0 else float("nan")
+
+
+def _spearman_rho(a: Sequence[float], b: Sequence[float]) -> float:
+    """Spearman's ρ (Pearson's r of average ranks)."""
+
+    def ranks(x):
+        x = np.asarray(x, np.float64)
+        order = np.argsort(x, kind="stable")
+        r = np.empty(len(x))
+        r[order] = np.arange(len(x), dtype=np.float64)
+        for value in np.unique(x):  # average the ranks of ties
+            r[x == value] = r[x == value].mean()
+        return r
+
+    ra, rb = ranks(a), ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denominator = np.sqrt(np.sum(ra**2) * np.sum(rb**2))
+    return float(np.sum(ra * rb) / denominator) if denominator > 0 else float("nan")
+
+
+def paper_agreement(records: Sequence[Mapping], dataset: str = "aggregated") -> dict | None:
+    """How far our results follow the paper's on ``dataset``'s tables (issue 17's bar).
+
+    Returns ``{"kendall_tau": mean over settings of τ between the methods' MAE here and in the
+    paper, "settings": n, "per_setting": {key: τ}, "spearman_rho": ρ between ours' relative
+    MAE change vs no adaptation here and in the paper across the settings}`` or None when no
+    setting is in both.
+    """
+    ours, paper = _mean_over_seeds(records), load_paper_rows(PAPER_DATASETS.get(dataset, dataset))
+    taus, here, there = {}, [], []
+    for key, rows in ours.items():
+        theirs = paper.get(key)
+        if not theirs:
+            continue
+        common = [m for m in rows if m in theirs]
+        if len(common) >= 3:
+            taus[key] = _kendall_tau([rows[m]["MAE"] for m in common], [theirs[m]["MAE"] for m in common])
+        if all(m in rows and m in theirs for m in ("ours", "no_adaptation")):
+            here.append(rows["ours"]["MAE"] / rows["no_adaptation"]["MAE"] - 1)
+            there.append(theirs["ours"]["MAE"] / theirs["no_adaptation"]["MAE"] - 1)
+    if not taus:
+        return None
+    return {"kendall_tau": float(np.nanmean(list(taus.values()))), "settings": len(taus), "per_setting": taus,
+            "spearman_rho": _spearman_rho(here, there) if len(here) >= 3 else float("nan")}
+
+
+def _setting_tables(records: Sequence[Mapping], paper: Mapping, paper_label: str, heading: str) -> List[str]:
+    """One table per (protocol, shift) of ``records``, each followed by the paper's."""
     order = list(METHODS)
     labels = {m: METHODS[m].label for m in METHODS}
     oracle = [m for m in METHODS if METHODS[m].oracle]
-    ours = _mean_over_seeds(records)
-    paper = load_paper_rows()
-    first = records[0]
-    parts = [
-        "# Sweep results",
-        "",
-        f"Preset `{first['config']['preset']}` · config `{first['config_hash']}` · code `{first['code_version']}` · "
-        f"jax {first['jax_version']} · {first['device']}.",
-        "",
-        "Our numbers are on the embedded procedural benchmark (`pcal_jax.data`); each table is followed by the "
-        f"paper's own numbers for the same setting, **{PAPER_LABEL}**, for comparison of trends only — "
-        "they are different data and never mixed with ours. Bold: best non-oracle value. Metrics are per-image "
-        "means averaged over images, then over seeds. The last column is the MAE difference to no adaptation "
-        "with a 95 % paired bootstrap interval over rooms (the unit a method adapts on; seeds averaged per "
-        "room); † marks an interval that excludes zero.",
-    ]
-    compared = comparisons(records)
-    keys = sorted(ours, key=lambda k: (_protocol_rank(k[0]), _shift_rank(k[1])))
-    for protocol, shift in keys:
+    ours, compared = _mean_over_seeds(records), comparisons(records)
+    parts: List[str] = []
+    for protocol, shift in sorted(ours, key=lambda k: (_protocol_rank(k[0]), _shift_rank(k[1]))):
         rows = _ordered(ours[(protocol, shift)], order)
         any_row = next(iter(rows.values()))
-        parts += ["", f"## {protocol} · {shift}", "",
+        parts += ["", f"## {heading}{protocol} · {shift}", "",
                   f"Ours: {any_row['num_images']} evaluated images, {any_row['seeds']} seed(s).", "",
                   _markdown_table(rows, labels, oracle,
                                   extra={m: _interval_text(i) for m, i in compared[(protocol, shift)]["vs_none"].items()},
@@ -190,10 +259,15 @@ def tables_markdown(records: Sequence[Mapping]) -> str:
         paper_rows = paper.get((protocol, shift))
         if paper_rows:
             table_id = next(iter(paper_rows.values()))["table"]
-            parts += ["", f"*{PAPER_LABEL}, Table {table_id}:*", "",
+            parts += ["", f"*{paper_label}, Table {table_id}:*", "",
                       _markdown_table(_ordered(paper_rows, order), labels, oracle)]
-    parts += ["", "## Summary: relative MAE change vs no adaptation", "",
-              "Negative is better. `paper` columns are the paper's own relative change on real data."]
+    return parts
+
+
+def _summary_table(records: Sequence[Mapping], paper: Mapping) -> str:
+    order = list(METHODS)
+    ours = _mean_over_seeds(records)
+    keys = sorted(ours, key=lambda k: (_protocol_rank(k[0]), _shift_rank(k[1])))
     summary_methods = [m for m in order if m != "no_adaptation" and any(m in ours[k] for k in keys)]
     header = "| protocol · shift | " + " | ".join(summary_methods) + " | paper: ours |"
     lines = [header, "|" + "---|" * (len(summary_methods) + 2)]
@@ -207,13 +281,55 @@ def tables_markdown(records: Sequence[Mapping]) -> str:
         paper_cell = (f"{100 * (p['ours']['MAE'] / p['no_adaptation']['MAE'] - 1):+.1f}%"
                       if "ours" in p and "no_adaptation" in p else "–")
         lines.append(f"| {key[0]} · {key[1]} | " + " | ".join(cells) + f" | {paper_cell} |")
+    return "\n".join(lines)
+
+
+def _verdict(records: Sequence[Mapping], dataset: str) -> str:
     counts = significance_counts(records)
     beats, best = counts["ours_beats_none"], counts["ours_best"]
     sig = ((f", {beats[1]}/{beats[2]} with a 95 % interval excluding zero", f", {best[1]}/{best[2]} significantly "
             "ahead of the next best") if beats[1] is not None else (" (no per-room values: no intervals)", ""))
-    parts += ["", "\n".join(lines), "",
-              f"Ours better than no adaptation in {beats[0]}/{beats[2]} settings as measured{sig[0]}; best "
-              f"non-oracle method in {best[0]}/{best[2]} as measured{sig[1]}.", ""]
+    text = (f"Ours better than no adaptation in {beats[0]}/{beats[2]} settings as measured{sig[0]}; best "
+            f"non-oracle method in {best[0]}/{best[2]} as measured{sig[1]}.")
+    agreement = paper_agreement(records, dataset)
+    if agreement is not None:
+        text += (f" Agreement with the paper's tables ({_PAPER_LABELS.get(dataset, dataset)}): method ranking per "
+                 f"setting, mean Kendall τ = {agreement['kendall_tau']:.2f} over {agreement['settings']} settings; "
+                 f"ours' relative MAE change across settings, Spearman ρ = {agreement['spearman_rho']:.2f}.")
+    return text
+
+
+def tables_markdown(records: Sequence[Mapping]) -> str:
+    """The whole ``tables.md`` text: the pooled tables, then each target data set's."""
+    first = records[0]
+    parts = [
+        "# Sweep results",
+        "",
+        f"Preset `{first['config']['preset']}` · config `{first['config_hash']}` · code `{first['code_version']}` · "
+        f"jax {first['jax_version']} · {first['device']}.",
+        "",
+        "Our numbers are on the embedded procedural benchmark (`pcal_jax.data`); each table is followed by the "
+        f"paper's own numbers for the same setting on real data, **labelled as the paper's**, for comparison of "
+        "trends only — they are different data and never mixed with ours. Bold: best non-oracle value. Metrics "
+        "are per-image means averaged over images, then over seeds. The last column is the MAE difference to no "
+        "adaptation with a 95 % paired bootstrap interval over rooms (the unit a method adapts on; seeds "
+        "averaged per room); † marks an interval that excludes zero.",
+    ]
+    names = dataset_names(records)
+    if names:
+        parts += ["", f"Target data sets: {', '.join(names)} (`pcal_jax.data.domains`: what each imitates). "
+                      "First the aggregate, pooled over all their images as the paper's aggregated tables are, "
+                      "then each on its own beside the paper's table for its real counterpart."]
+    views = [("aggregated", records, "")] + [(n, dataset_records(records, n), f"{n} · ") for n in names]
+    summaries = []
+    for name, subset, heading in views:
+        paper = load_paper_rows(PAPER_DATASETS.get(name, name))
+        parts += _setting_tables(subset, paper, _PAPER_LABELS.get(name, PAPER_LABEL), heading)
+        summaries += ["", f"### {'aggregated' if not heading else name}", "", _summary_table(subset, paper), "",
+                      _verdict(subset, name)]
+    parts += ["", "## Summary: relative MAE change vs no adaptation", "",
+              "Negative is better. `paper` columns are the paper's own relative change on real data."]
+    parts += summaries + [""]
     return "\n".join(parts)
 
 

@@ -249,9 +249,21 @@ class Runner:
         scores = metrics.aggregate(per_image)
         # Per room (the unit a method adapts on): what the report's paired bootstrap resamples.
         rooms, image_mae = split.scene_ids[result.eval_indices][has_gt], np.asarray(per_image["MAE"])
+        datasets = split.dataset_ids[result.eval_indices][has_gt]
         # Rooms of another data seed are other rooms: their keys say which.
         prefix = f"data{cell.data_seed}:" if cell.data_seed else ""
         scene_mae = {f"{prefix}{room}": float(image_mae[rooms == room].mean()) for room in np.unique(rooms)}
+        # Each target data set on its own (the paper's per-data-set tables); the cell's own
+        # metrics pool every image, as the paper's aggregated tables do.
+        per_dataset = {}
+        if len(split.dataset_names) > 1:
+            for d, name in enumerate(split.dataset_names):
+                keep = datasets == d
+                if keep.any():
+                    subset = metrics.aggregate({k: np.asarray(v)[keep] for k, v in per_image.items()})
+                    per_dataset[name] = {**{m: subset[m] for m in metrics.METRIC_NAMES},
+                                         "num_images": subset["num_images"],
+                                         "rooms": [f"{prefix}{room}" for room in np.unique(rooms[keep])]}
         losses = [log["loss"] for log in result.logs if np.isfinite(log.get("loss", np.nan))]
         record = {
             "cell": cell.id, "protocol": cell.protocol, "shift": cell.shift, "method": cell.method, "seed": cell.seed,
@@ -260,6 +272,7 @@ class Runner:
             "num_images": scores["num_images"],
             "num_scenes": int(len(np.unique(split.scene_ids))),
             "scene_mae": scene_mae,
+            "per_dataset": per_dataset,
             "steps": len(result.logs),
             "skipped_updates": int(result.state.skipped),
             "mean_loss": float(np.mean(losses)) if losses else None,

@@ -14,23 +14,15 @@ them as they are (``--set views.num_views=4``), and every value is validated.
 from __future__ import annotations
 
 import dataclasses
-import math
 import typing
 from typing import Any, Mapping, Tuple
 
+from pcal_jax import validate
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.stretch import SceneSizeRule
 from pcal_jax.views import ViewConfig
 
 __all__ = ["AdaptConfig", "override", "flat_fields"]
-
-
-def _check_number(owner: str, name: str, value: Any, *, positive: bool = False, integer: bool = False) -> None:
-    kind = int if integer else (int, float)
-    if isinstance(value, bool) or not isinstance(value, kind) or (not integer and not math.isfinite(value)):
-        raise TypeError(f"{owner}.{name} must be a finite {'integer' if integer else 'number'}, got {value!r}")
-    if (value <= 0) if positive else (value < 0):
-        raise ValueError(f"{owner}.{name} must be {'> 0' if positive else '>= 0'}, got {value!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,12 +48,12 @@ class AdaptConfig:
     remat_network: bool = False
 
     def __post_init__(self):
-        _check_number("AdaptConfig", "learning_rate", self.learning_rate)  # 0 freezes the network (diagnostics)
-        _check_number("AdaptConfig", "weight_decay", self.weight_decay)
-        _check_number("AdaptConfig", "batch_size", self.batch_size, positive=True, integer=True)
-        _check_number("AdaptConfig", "epochs", self.epochs, positive=True, integer=True)
-        if not isinstance(self.remat_network, bool):
-            raise TypeError(f"AdaptConfig.remat_network must be True or False, got {self.remat_network!r}")
+        """Types and ranges of every field (``validate``): InvalidValue naming the field and value."""
+        validate.number("AdaptConfig.learning_rate", self.learning_rate, low=0)  # 0 freezes the network (diagnostics)
+        validate.number("AdaptConfig.weight_decay", self.weight_decay, low=0)
+        validate.number("AdaptConfig.batch_size", self.batch_size, integer=True, positive=True)
+        validate.number("AdaptConfig.epochs", self.epochs, integer=True, positive=True)
+        validate.flag("AdaptConfig.remat_network", self.remat_network)
         for name, kind in (("views", ViewConfig), ("geometry", ChamferNormalOptions), ("scene_size", SceneSizeRule)):
             if not isinstance(getattr(self, name), kind):
                 raise TypeError(f"AdaptConfig.{name} must be a {kind.__name__}, got {getattr(self, name)!r}")

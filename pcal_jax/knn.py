@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcal_jax import native
+from pcal_jax import native, validate
 
 Array = jax.Array
 
@@ -34,10 +34,26 @@ __all__ = ["knn", "BACKENDS"]
 
 
 def check_cloud(name: str, points: Array) -> None:
+    """Always (static): ``points`` is a floating-point (N, 3) cloud (vmap for a batch of clouds)."""
+    if not hasattr(points, "ndim"):
+        raise TypeError(f"{name} must be an array (N, 3), got {type(points).__name__}")
     if points.ndim != 2 or points.shape[-1] != 3:
         raise ValueError(f"{name} must be a point cloud of shape (N, 3), got shape {points.shape}")
     if not jnp.issubdtype(points.dtype, jnp.floating):
         raise TypeError(f"{name} must be floating point, got dtype {points.dtype}")
+
+
+def check_cloud_values(name: str, points: Array, mask: Array) -> None:
+    """Eager only (a traced cloud passes unchecked): the points where ``mask`` holds are finite.
+
+    Masked-out points may hold anything (they are never used)."""
+    if isinstance(points, jax.core.Tracer) or isinstance(mask, jax.core.Tracer):
+        return
+    values, used = np.asarray(points, dtype=np.float64), np.asarray(mask)
+    bad = used & ~np.isfinite(values).all(axis=-1)
+    if bad.any():
+        raise ValueError(f"{name} must hold finite points where valid, got {int(bad.sum())} of {len(values)} "
+                         f"with NaN/inf (first: point {int(np.argmax(bad))} = {values[np.argmax(bad)].tolist()})")
 
 
 def check_mask(name: str, mask: Optional[Array], size: int) -> Array:
@@ -307,19 +323,30 @@ def knn(
 
     Returns:
       ``(sq_dists (Q, k), idx (Q, k) int32)``, nearest first.
+
+    Checked always (under jit too): shapes and dtypes of the clouds and mask, ``k`` an integer
+    in [1, N], ``chunk`` a positive integer, ``ref_grid`` two positive integers with H·W = N,
+    the backend's name. Eagerly only: the valid reference points are finite (a NaN reference
+    would corrupt every query's search). A non-finite query point is not an error: it affects
+    only its own row (NaN distances with "brute"; inf and idx −1, no neighbour found, with the
+    grid searches).
     """
     check_cloud("query", query)
     check_cloud("ref", ref)
     n = ref.shape[0]
     ref_valid = check_mask("ref_valid", ref_valid, n)
+    validate.number("knn: k", k, integer=True, positive=True)
     if not 1 <= k <= n:
         raise ValueError(f"k must be in [1, {n}] (the number of reference points), got {k}")
-    if chunk < 1:
-        raise ValueError(f"chunk must be positive, got {chunk}")
+    validate.number("knn: chunk", chunk, integer=True, positive=True)
     if backend not in BACKENDS:
         raise ValueError(f"unknown kNN backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    check_cloud_values("ref", ref, ref_valid)
     if ref_grid is not None:
-        height, width = (int(v) for v in ref_grid)
+        if isinstance(ref_grid, (str, bytes)) or len(ref_grid) != 2:
+            raise ValueError(f"knn: ref_grid must be (H, W), got {ref_grid!r}")
+        height, width = (validate.number(f"knn: ref_grid[{i}]", v, integer=True, positive=True)
+                         for i, v in enumerate(ref_grid))
         if height * width != n:
             raise ValueError(f"ref_grid {tuple(ref_grid)} has {height * width} points but ref has {n}")
         ref_grid = (height, width)

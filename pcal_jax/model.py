@@ -44,6 +44,8 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
+from pcal_jax import sphere, validate
+
 Array = jax.Array
 
 __all__ = [
@@ -57,6 +59,13 @@ __all__ = [
     "antialiased_max_pool",
     "upsample_bilinear_2x",
 ]
+
+
+def _int_tuple(label: str, values: Any) -> Tuple[int, ...]:
+    """A sequence of positive integers as a tuple of ints; InvalidValue naming ``label`` otherwise."""
+    if isinstance(values, (str, bytes)) or not hasattr(values, "__iter__"):
+        raise validate.InvalidValue(f"{label} must be a tuple of positive integers, got {values!r}")
+    return tuple(validate.number(f"{label}[{i}]", v, integer=True, positive=True) for i, v in enumerate(values))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -91,23 +100,34 @@ class ModelConfig:
     resolution: Tuple[int, int] = (256, 512)
 
     def __post_init__(self):
-        features = tuple(int(f) for f in self.features)
+        """Types and ranges of every field (``validate``): InvalidValue naming the field and value.
+
+        ``features`` and ``resolution`` may be any sequence of integers (a JSON list too);
+        they are stored as tuples of ints, and NumPy integers as ints.
+        """
+        features = _int_tuple("ModelConfig.features", self.features)
+        resolution = _int_tuple("ModelConfig.resolution", self.resolution)
+        if not features:
+            raise validate.InvalidValue(f"ModelConfig.features must be a non-empty tuple of positive ints, "
+                                        f"got {self.features!r}")
+        if len(resolution) != 2:
+            raise validate.InvalidValue(f"ModelConfig.resolution must be (height, width), got {self.resolution!r}")
         object.__setattr__(self, "features", features)
-        object.__setattr__(self, "resolution", tuple(int(r) for r in self.resolution))
-        if not features or any(f <= 0 for f in features):
-            raise ValueError(f"features must be a non-empty tuple of positive ints, got {self.features!r}")
+        object.__setattr__(self, "resolution", resolution)
+        for name in ("bottleneck", "convs_per_block", "bottleneck_blocks"):  # stored as int (JSON-able)
+            object.__setattr__(self, name, validate.number(f"ModelConfig.{name}", getattr(self, name), integer=True,
+                                                           positive=True))
         if self.bottleneck != 2 * features[-1]:
-            raise ValueError(
-                f"bottleneck must be 2 * features[-1] = {2 * features[-1]} (Pano3D's first "
+            raise validate.InvalidValue(
+                f"ModelConfig.bottleneck must be 2 * features[-1] = {2 * features[-1]} (Pano3D's first "
                 f"up-projection maps 2f -> f), got {self.bottleneck}"
             )
-        if self.convs_per_block < 1 or self.bottleneck_blocks < 1:
-            raise ValueError("convs_per_block and bottleneck_blocks must be >= 1")
-        if len(self.resolution) != 2:
-            raise ValueError(f"resolution must be (height, width), got {self.resolution!r}")
+        validate.number("ModelConfig.bn_momentum", self.bn_momentum, low=0, high=1, high_open=True)
+        validate.number("ModelConfig.bn_epsilon", self.bn_epsilon, positive=True)
+        validate.number("ModelConfig.depth_bias_init", self.depth_bias_init)
         multiple = self.size_multiple
-        if self.resolution[0] % multiple or self.resolution[1] % multiple:
-            raise ValueError(f"resolution {self.resolution} is not divisible by 2**levels = {multiple}")
+        if resolution[0] % multiple or resolution[1] % multiple:
+            raise validate.InvalidValue(f"ModelConfig.resolution {resolution} is not divisible by 2**levels = {multiple}")
 
     @property
     def size_multiple(self) -> int:
@@ -341,7 +361,8 @@ class UNet(nn.Module):
 
         Args:
           images: float (B, H, W, 3) RGB in [0, 1]; H and W multiples of
-            ``config.size_multiple``.
+            ``config.size_multiple``. Shape and dtype are checked always, values (finite,
+            in [0, 1]) on eager calls only (``_check_images``).
           train: BatchNorm mode (batch statistics and running-average updates when True).
           return_features: also return the last decoder features.
 
@@ -350,7 +371,7 @@ class UNet(nn.Module):
           (B, H, W, config.features[0]) when ``return_features``.
         """
         cfg = self.config
-        _check_images(images, cfg)
+        images = _check_images(images, cfg)
         bn = dict(momentum=cfg.bn_momentum, epsilon=cfg.bn_epsilon)
         enc = Stages("enc", name="enc", **bn)
         dec = Stages("dec", name="dec", **bn)
@@ -372,19 +393,33 @@ class UNet(nn.Module):
         return depth
 
 
-def _check_images(images: Array, cfg: ModelConfig) -> None:
-    # Shapes and dtypes are static, so these checks cost nothing under jit.
+def _check_images(images: Array, cfg: ModelConfig) -> Array:
+    """The UNet's input contract; returns ``images`` as a jax array.
+
+    Always (shapes and dtypes are static, so under ``jax.jit`` too, at trace time): a batch
+    (B, H, W, 3) — one panorama (H, W, 3) is refused with a hint to add the batch axis, as
+    BatchNorm in train mode needs the batch —, floating point, H and W multiples of
+    ``config.size_multiple``. Eagerly only (concrete arrays; a traced argument under jit,
+    vmap or grad is not checked): every value finite and in [0, 1] (within
+    ``sphere.IMAGE_RANGE_TOLERANCE``).
+    """
+    images = jnp.asarray(images)
+    if images.ndim == 3 and images.shape[-1] == 3:
+        raise ValueError(f"UNet: images must be a batch (B, H, W, 3), got one panorama of shape {images.shape}; "
+                         "pass images[None] for a batch of one")
     if images.ndim != 4 or images.shape[-1] != 3:
-        raise ValueError(f"UNet expects images of shape (B, H, W, 3), got {images.shape}")
+        raise ValueError(f"UNet: images must be a batch (B, H, W, 3), got shape {images.shape}")
     if not jnp.issubdtype(images.dtype, jnp.floating):
-        raise TypeError(f"UNet expects float images in [0, 1], got dtype {images.dtype}")
+        raise TypeError(f"UNet: images must be float in [0, 1], got dtype {images.dtype}")
     _, height, width, _ = images.shape
     multiple = cfg.size_multiple
     if height % multiple or width % multiple:
         raise ValueError(
-            f"image size {height}x{width} is not divisible by 2**levels = {multiple} "
+            f"UNet: image size {height}x{width} is not divisible by 2**levels = {multiple} "
             f"(features {cfg.features}); resize or use fewer levels"
         )
+    sphere._check_image_values("UNet", "images", images)
+    return images
 
 
 def make_model(config: ModelConfig | str) -> UNet:
@@ -404,11 +439,22 @@ def init_variables(model: UNet, key: Array, *, height: int | None = None, width:
     ``height``/``width`` default to the smallest valid size (``config.size_multiple``): the
     variables are the same at every size, and a small trace keeps this cheap even for the
     paper preset. The compiled initialiser is cached per (config, size).
+
+    Checks: ``model`` a ``UNet``; ``height``/``width`` positive integers, multiples of
+    ``config.size_multiple`` (InvalidValue naming the argument and value).
     """
+    if not isinstance(model, UNet):
+        raise TypeError(f"init_variables: model must be a UNet (make_model), got {type(model).__name__}")
     cfg = model.config
-    height = cfg.size_multiple if height is None else int(height)
-    width = cfg.size_multiple if width is None else int(width)
-    return _compiled_init(cfg, height, width)(key)
+    size = {}
+    for name, value in (("height", height), ("width", width)):
+        value = cfg.size_multiple if value is None else validate.number(f"init_variables: {name}", value,
+                                                                         integer=True, positive=True)
+        if value % cfg.size_multiple:
+            raise validate.InvalidValue(f"init_variables: {name} must be a multiple of 2**levels = "
+                                        f"{cfg.size_multiple} (features {cfg.features}), got {value}")
+        size[name] = value
+    return _compiled_init(cfg, size["height"], size["width"])(key)
 
 
 @functools.lru_cache(maxsize=16)

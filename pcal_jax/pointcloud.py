@@ -11,8 +11,10 @@ from typing import Optional, Tuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-from pcal_jax.knn import check_cloud, check_mask, dot3, knn
+from pcal_jax import validate
+from pcal_jax.knn import check_cloud, check_cloud_values, check_mask, dot3, knn
 
 Array = jax.Array
 
@@ -52,18 +54,26 @@ def subsample(
 
     Returns:
       ``(points (num, 3), valid (num,))``.
+
+    Checked always: shapes and dtypes, ``num`` an integer >= 1 (<= N without replacement),
+    ``replace`` a bool. Eagerly only: ``weights`` finite and >= 0.
     """
     check_cloud("points", points)
     n = points.shape[0]
     valid = check_mask("valid", valid, n)
+    validate.number("subsample: num", num, integer=True, positive=True)
+    validate.flag("subsample: replace", replace)
     if not replace and num > n:
         raise ValueError(f"cannot draw num={num} points without replacement from a cloud of {n} points")
-    if num < 1:
-        raise ValueError(f"num must be positive, got {num}")
     if weights is None:
         weights = jnp.ones((n,), points.dtype)
-    elif weights.shape != (n,):
-        raise ValueError(f"weights must have shape ({n},) to match the cloud, got shape {weights.shape}")
+    elif jnp.shape(weights) != (n,):
+        raise ValueError(f"weights must have shape ({n},) to match the cloud, got shape {jnp.shape(weights)}")
+    elif not isinstance(weights, jax.core.Tracer):
+        w = np.asarray(weights, dtype=np.float64)
+        if not (np.isfinite(w) & (w >= 0)).all():
+            raise ValueError(f"subsample: weights must be finite and >= 0, got {int(np.isnan(w).sum())} NaN, "
+                             f"{int((w < 0).sum())} negative, {int(np.isinf(w).sum())} inf of {n}")
     usable = valid & (weights > 0)
     if replace:
         # Inverse-CDF sampling, O(N + num log N): ``jax.random.categorical`` with a sample
@@ -125,20 +135,57 @@ def chamfer(
 
     Returns:
       () scalar.
+
+    Checked always: shapes and dtypes (one cloud each: vmap for batches), ``max_sq_dist`` a
+    number > 0 (inf allowed) or None (when it is not traced), ``symmetric`` a bool, ``chunk`` a positive integer.
+    Eagerly only: the valid points of both clouds are finite. Under jit a NaN point is not
+    caught: its distance fails the ``< max_sq_dist`` cut and it drops out of the mean (with
+    ``max_sq_dist=None`` the result is NaN).
     """
     check_cloud("x", x)
     check_cloud("y", y)
     x_valid = check_mask("x_valid", x_valid, x.shape[0])
     y_valid = check_mask("y_valid", y_valid, y.shape[0])
+    if max_sq_dist is not None and not isinstance(max_sq_dist, jax.core.Tracer):  # a traced cut is not checked
+        scalar = np.asarray(max_sq_dist).item() if jnp.ndim(max_sq_dist) == 0 else max_sq_dist
+        validate.number("chamfer: max_sq_dist", scalar, positive=True, finite=False)
+    validate.flag("chamfer: symmetric", symmetric)
+    check_cloud_values("x", x, x_valid)
+    check_cloud_values("y", y, y_valid)
     out = _one_way(x, y, x_valid, y_valid, max_sq_dist, chunk)
     if symmetric:
         out = out + _one_way(y, x, y_valid, x_valid, max_sq_dist, chunk)
     return out
 
 
-@jax.custom_jvp
 def smallest_eigenvector(cov: Array) -> Array:
     """Unit eigenvector (3,) of the smallest eigenvalue of a symmetric (3, 3) matrix.
+
+    A stack (..., 3, 3) is vmapped: (..., 3). Checked always: the shape (..., 3, 3) and a
+    floating dtype; eagerly only: finite and symmetric (within 1e-5 of its scale) — eigh
+    reads one triangle, so a non-symmetric matrix would give a silently wrong vector.
+    The NaN-safe derivative is ``_smallest_eigenvector``'s (its docstring says how).
+    """
+    shape = tuple(jnp.shape(cov))
+    if len(shape) < 2 or shape[-2:] != (3, 3):
+        raise ValueError(f"smallest_eigenvector: cov must be a (3, 3) matrix or a stack (..., 3, 3), got shape {shape}")
+    if not jnp.issubdtype(jnp.result_type(cov), jnp.floating):
+        raise TypeError(f"smallest_eigenvector: cov must be floating point, got dtype {jnp.result_type(cov)}")
+    if not isinstance(cov, jax.core.Tracer):
+        m = np.asarray(cov, dtype=np.float64)
+        if not np.isfinite(m).all():
+            raise ValueError("smallest_eigenvector: cov must be finite")
+        asym = float(np.abs(m - np.swapaxes(m, -1, -2)).max())
+        if asym > 1e-5 * max(float(np.abs(m).max()), 1e-30):
+            raise ValueError(f"smallest_eigenvector: cov must be symmetric, got max |C - Cᵀ| = {asym:.3g}")
+    if len(shape) > 2:
+        return jax.vmap(smallest_eigenvector)(cov)
+    return _smallest_eigenvector(cov)
+
+
+@jax.custom_jvp
+def _smallest_eigenvector(cov: Array) -> Array:
+    """``smallest_eigenvector`` of one (3, 3) matrix (unchecked).
 
     The value comes from ``jnp.linalg.eigh``. Its derivative is a custom JVP: JAX's eigh
     derivative builds the full ``1 / (λ_j − λ_i)`` matrix, which is inf whenever the two
@@ -151,7 +198,7 @@ def smallest_eigenvector(cov: Array) -> Array:
     return jnp.linalg.eigh(cov)[1][:, 0]
 
 
-@smallest_eigenvector.defjvp
+@_smallest_eigenvector.defjvp
 def _smallest_eigenvector_jvp(primals, tangents):
     (cov,), (dcov,) = primals, tangents
     w, v = jnp.linalg.eigh(cov)
@@ -300,6 +347,9 @@ def estimate_normals(
 
     Returns:
       (N, 3) unit normals (zeros where undefined).
+
+    Checked always: shapes and dtypes, ``k`` an integer in [3, R]; eagerly only: the valid
+    points (and valid reference points) are finite.
     """
     check_cloud("points", points)
     n = points.shape[0]
@@ -309,8 +359,12 @@ def estimate_normals(
     else:
         check_cloud("reference", reference)
         reference_valid = check_mask("reference_valid", reference_valid, reference.shape[0])
+    validate.number("estimate_normals: k", k, integer=True, positive=True)
     if k < 3:
         raise ValueError(f"k must be at least 3 to define a plane, got {k}")
+    check_cloud_values("points", points, valid)
+    if reference is not points:
+        check_cloud_values("reference", reference, reference_valid)
     sq, idx = knn(points, reference, k, ref_valid=reference_valid, chunk=chunk, ref_grid=reference_grid)
     found = jnp.isfinite(sq)[..., None]  # (N, k, 1)
     count = jnp.sum(found, axis=1)  # (N, 1)

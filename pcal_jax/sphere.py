@@ -93,6 +93,25 @@ def _check_range_values(where: str, name: str, depth) -> None:
     )
 
 
+# Eager images may stray this far outside [0, 1] (interpolation rounding) before it is an error.
+IMAGE_RANGE_TOLERANCE = 1e-3
+
+
+def _check_image_values(where: str, name: str, image) -> None:
+    """Eager only: an image holds finite values in [0, 1] (within ``IMAGE_RANGE_TOLERANCE``)."""
+    if not _is_concrete(image):
+        return
+    values = np.asarray(image, dtype=np.float64)
+    finite = np.isfinite(values)
+    if not finite.all():
+        first = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ValueError(f"{where}: {name} must be finite RGB in [0, 1], got {int((~finite).sum())} NaN/inf of "
+                         f"{values.size} values in shape {values.shape} (first at index {first})")
+    if values.size and (values.min() < -IMAGE_RANGE_TOLERANCE or values.max() > 1.0 + IMAGE_RANGE_TOLERANCE):
+        raise ValueError(f"{where}: {name} must be RGB in [0, 1], got values in [{values.min():g}, {values.max():g}] "
+                         "(an 8-bit image? divide by 255)")
+
+
 def _check_matrix_shape(where: str, name: str, matrix) -> None:
     """Always (static): ``matrix`` is (3, 3)."""
     shape = tuple(jnp.shape(matrix))

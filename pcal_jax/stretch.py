@@ -34,7 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcal_jax import sphere
+from pcal_jax import sphere, validate
 
 Array = jax.Array
 
@@ -152,18 +152,14 @@ class SceneSizeRule:
     log_depth: bool = False
 
     def __post_init__(self):
-        for name in ("low", "high", "sigma"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise TypeError(f"SceneSizeRule.{name} must be a number, got {value!r}")
-            if math.isnan(value):
-                raise ValueError(f"SceneSizeRule.{name} must not be NaN")
-        if not isinstance(self.log_depth, bool):
-            raise TypeError(f"SceneSizeRule.log_depth must be True or False, got {self.log_depth!r}")
+        """Types and ranges of every field (``validate``): InvalidValue naming the field and value.
+        ``low``/``high`` may be negative (log thresholds) or infinite (never small / large)."""
+        validate.number("SceneSizeRule.low", self.low, finite=False)
+        validate.number("SceneSizeRule.high", self.high, finite=False)
+        validate.number("SceneSizeRule.sigma", self.sigma, low=0, high=1, low_open=True, high_open=True)
+        validate.flag("SceneSizeRule.log_depth", self.log_depth)
         if not self.low < self.high:
-            raise ValueError(f"SceneSizeRule needs low < high, got low={self.low}, high={self.high}")
-        if not 0 < self.sigma < 1:
-            raise ValueError(f"SceneSizeRule.sigma must lie in (0, 1), got {self.sigma}")
+            raise validate.InvalidValue(f"SceneSizeRule needs low < high, got low={self.low}, high={self.high}")
 
 
 class SceneSize(NamedTuple):

@@ -9,14 +9,13 @@ small or large, a random pano stretch of the image toward the training rooms' sc
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcal_jax import stretch, warp
+from pcal_jax import stretch, validate, warp
 from pcal_jax.stretch import SceneSize, SceneSizeRule
 
 Array = jax.Array
@@ -42,14 +41,11 @@ class ViewConfig:
     fill_holes: bool = False
 
     def __post_init__(self):
-        if isinstance(self.num_views, bool) or not isinstance(self.num_views, int) or self.num_views < 0:
-            raise ValueError(f"ViewConfig.num_views must be an integer >= 0, got {self.num_views!r}")
-        for name in ("max_translation", "splat_max_depth"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-                raise ValueError(f"ViewConfig.{name} must be a finite number >= 0, got {value!r}")
-        if not isinstance(self.fill_holes, bool):
-            raise TypeError(f"ViewConfig.fill_holes must be True or False, got {self.fill_holes!r}")
+        """Types and ranges of every field (``validate``): InvalidValue naming the field and value."""
+        validate.number("ViewConfig.num_views", self.num_views, integer=True, low=0)
+        validate.number("ViewConfig.max_translation", self.max_translation, low=0)
+        validate.number("ViewConfig.splat_max_depth", self.splat_max_depth, positive=True)  # exp(-2 d / 0) is NaN
+        validate.flag("ViewConfig.fill_holes", self.fill_holes)
 
 
 class Views(NamedTuple):
@@ -119,9 +115,26 @@ def make_views(key: Array, image: Array, depth: Array, config: ViewConfig,
 
     Returns:
       ``Views`` with a leading N axis.
+
+    A batch — image (B, H, W, 3), depth (B, H, W) (and ``size`` with a leading B axis) — is
+    vmapped: image b uses ``jax.random.split(key, B)[b]``, and every field gets a leading
+    (B, N). Checked always (under jit too): ``config`` a ``ViewConfig`` with num_views >= 1,
+    ``rule`` a ``SceneSizeRule`` or None, the shapes (``warp.synthesize_view``'s checks: image
+    float, depth (H, W) of the image's size); eagerly only, depth finite and >= 0.
     """
+    if not isinstance(config, ViewConfig):
+        raise TypeError(f"make_views: config must be a ViewConfig, got {type(config).__name__}")
+    if rule is not None and not isinstance(rule, SceneSizeRule):
+        raise TypeError(f"make_views: rule must be a stretch.SceneSizeRule or None, got {type(rule).__name__}")
     if config.num_views < 1:
-        raise ValueError("make_views needs num_views >= 1")
+        raise ValueError(f"make_views needs num_views >= 1, got ViewConfig.num_views = {config.num_views}")
+    if jnp.ndim(image) == 4:
+        if jnp.ndim(depth) != 3 or jnp.shape(depth)[0] != jnp.shape(image)[0]:
+            raise ValueError(f"make_views: a batch of images (B, H, W, 3) needs depth (B, H, W), got shapes "
+                             f"{jnp.shape(image)} and {jnp.shape(depth)}")
+        keys = jax.random.split(key, jnp.shape(image)[0])
+        one = lambda k, im, d, sz: make_views(k, im, d, config, rule, size=sz)
+        return jax.vmap(one)(keys, image, depth, size)
     if rule is None:
         size, sigma = _RIGID, 1.0
     else:

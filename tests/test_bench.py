@@ -115,7 +115,7 @@ def test_step_network_scales_the_checkpoint_for_the_stretch_branch():
     none, text_none = inputs.step_network(model, "default", "none")
     half, text_half = inputs.step_network(model, "default", "stretch")
     assert "checkpoint" in text_none and "stretch" in text_half
-    images, _ = inputs.rendered_batch(1, *model.config.resolution, style="target", seed=100)
+    images, _ = inputs.rendered_batch(1, *model.config.resolution, style="target", seed=inputs.STEP_ROOM_SEED)
     predict = jax.jit(lambda v, x: model.apply(v, x, train=False))
     d_none, d_half = (np.asarray(predict(v, jnp.asarray(images))) for v in (none, half))
     np.testing.assert_allclose(d_half, inputs.STRETCH_DEPTH_SCALE * d_none, rtol=1e-5, atol=1e-6)

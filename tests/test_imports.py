@@ -43,6 +43,7 @@ LAYERS: Dict[str, int] = {
     "pcal_jax": 0,  # the package's own __init__ only (see EXACT)
     "pcal_jax.sphere": 0,
     "pcal_jax.io": 0,
+    "pcal_jax.validate": 0,  # scalar checks of config fields and arguments
     "pcal_jax.native": 0,
     # 1: geometry and array tools on top of sphere.
     "pcal_jax.stretch": 1,

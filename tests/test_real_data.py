@@ -22,7 +22,9 @@ from scipy.spatial.transform import Rotation
 from pcal_jax import sphere
 from pcal_jax.data import make_scene, render_panorama, sample_camera_positions
 from pcal_jax.data import real, real_common
-from pcal_jax.data.real import RealDataError, load_real_dataset
+from pcal_jax.data.real import (REAL_DATASETS, RealDataError, camera_points, in_box, load_real_dataset, project_depth,
+                                quantile_box, resize_image, room_category)
+from pcal_jax.data.stanford import stanford_rotation
 
 H, W = 32, 64  # working resolution
 FILE_H, FILE_W = 64, 128  # the panoramas on disk (resized 2x by the loader)
@@ -589,3 +591,53 @@ def test_pretrain_evaluates_imported_weights_on_a_real_layout(world, tmp_path):
     assert set(table) == set(SHIFTS)
     assert table["dataset_shift"]["num_images"] == 5 and table["large_scene"]["num_images"] == 3
     assert (tmp_path / "eval" / "metrics.md").exists()
+
+
+# --------------------------------------------------------------------------- bad arguments (issue 20)
+
+
+@pytest.mark.parametrize("options, error, message", [
+    (dict(height="4"), ValueError, r"height must be an integer >= 2, got '4' \(a str\)"),
+    (dict(height=4.0), ValueError, r"height must be an integer >= 2, got 4\.0 \(a float\)"),
+    (dict(height=3), ValueError, "width = 2 height, got 3x8"),
+    (dict(quantile=0.7), ValueError, r"quantile must lie in \[0, 0\.5\), got 0\.7"),
+    (dict(quantile=float("nan")), ValueError, "quantile .*must not be NaN"),
+    (dict(resize="cubic"), ValueError, "unknown resize method 'cubic'"),
+    (dict(progress="yes"), TypeError, "progress must be True or False, got 'yes'"),
+    (dict(cache_dir=3), TypeError, "cache_dir must be a path or None, got int"),
+    (dict(categories={"huge": ("hall",)}), ValueError, r"categories may only name 'large' and 'small', got \['huge'\]"),
+    (dict(categories={"large": "hallway"}), TypeError, r"categories\['large'\] must be a sequence of room-type prefixes"),
+    (dict(categories=["large"]), TypeError, "categories must map 'large' / 'small' to room-type prefixes, got list"),
+])
+@pytest.mark.parametrize("name", REAL_DATASETS)
+def test_bad_load_arguments_are_named_before_any_file_is_read(tmp_path, name, options, error, message):
+    # tmp_path holds no data set at all: the argument is reported, not the missing folder.
+    with pytest.raises(error, match=message):
+        load_real_dataset(name, tmp_path, **{"height": 4, "width": 8, "progress": False, **options})
+
+
+def test_bad_split_names_are_named_before_any_file_is_read(tmp_path):
+    with pytest.raises(ValueError, match="Stanford area must be a folder name like 'area_3', got 'area 3'"):
+        load_real_dataset("stanford", tmp_path, height=4, width=8, split="area 3")
+    with pytest.raises(ValueError, match="OmniScenes split must be a folder prefix like 'turtlebot', got 3"):
+        load_real_dataset("omniscenes", tmp_path, height=4, width=8, split=3)
+
+
+@pytest.mark.parametrize("call, error, message", [
+    (lambda: camera_points(np.zeros((5, 3)), np.zeros(4), np.eye(3)), ValueError, r"expects a \(3,\) translation, got shape \(4,\)"),
+    (lambda: camera_points(np.zeros((5, 3)), np.zeros(3), np.full((3, 3), np.nan)), ValueError,
+     r"camera_points: rotation must be finite, got 9 NaN/inf"),
+    (lambda: camera_points(np.full((5, 3), np.inf), np.zeros(3), np.eye(3)), ValueError, "camera_points: xyz must be finite"),
+    (lambda: project_depth(np.full((5, 3), np.nan), height=4, width=8), ValueError, "project_depth: points must be finite"),
+    (lambda: project_depth(np.ones((5, 3)), height=2.5, width=8), ValueError, r"project_depth: height must be a positive integer .*2\.5"),
+    (lambda: quantile_box(np.ones((5, 3)), quantile="0.1"), ValueError, r"quantile_box: quantile must be a number in \[0, 0\.5\), got '0\.1'"),
+    (lambda: in_box(np.zeros(2), np.zeros(3), np.ones(3)), ValueError, r"in_box: position must be a \(3,\) point, got shape \(2,\)"),
+    (lambda: in_box(np.zeros(3), np.zeros(3), np.ones(4)), ValueError, r"in_box: hi must be a \(3,\) point"),
+    (lambda: resize_image(np.zeros((4, 8, 3), np.uint8), 0, 8), ValueError, "resize_image: height must be a positive integer .*got 0"),
+    (lambda: room_category("office", ["large"]), TypeError, "categories must map"),
+    (lambda: stanford_rotation([0.1, 0.2]), ValueError, r"stanford_rotation: euler must be 3 finite angles"),
+    (lambda: stanford_rotation([np.nan, 0, 0]), ValueError, r"stanford_rotation: euler must be 3 finite angles"),
+])
+def test_bad_arguments_of_the_geometry_helpers_are_named(call, error, message):
+    with pytest.raises(error, match=message):
+        call()

@@ -10,11 +10,16 @@ import pytest
 
 from pcal_jax import io
 from pcal_jax.data import splits as splits_mod
-from pcal_jax.data import DATA_PRESETS, DataConfig, Split, load_split, load_splits, split_cache_path
+from pcal_jax.data import DATA_PRESETS, TARGET_DOMAINS, DataConfig, Split, TargetSpec, load_split, load_splits, split_cache_path
+from pcal_jax.data.domains import SOURCE_DOMAIN
 from pcal_jax.data.splits import SPLIT_NAMES, build_split, split_plan
 
-TINY = DataConfig(height=16, width=32, seed=1, source_train_scenes=2, source_val_scenes=1, target_scenes=2,
-                  large_scenes=1, small_scenes=1, views_per_scene=2, target_views_per_scene=2)
+TINY = DataConfig(height=16, width=32, seed=1, source_train_scenes=2, source_val_scenes=1, views_per_scene=2,
+                  targets=(TargetSpec("stanford", (1, 1, 1), (2, 2)), TargetSpec("omniscenes", (1, 1, 1), (3, 3))))
+
+
+def _count(config, split):
+    return sum(room.views for room in split_plan(config, split))
 
 
 def test_presets_have_the_sizes_the_sweep_needs():
@@ -22,38 +27,61 @@ def test_presets_have_the_sizes_the_sweep_needs():
     assert (smoke.height, smoke.width) == (32, 64)
     assert (default.height, default.width) == (64, 128)
     assert (paper.height, paper.width) == (256, 512)
-    n = {s: default.scenes(s) * default.views(s) for s in SPLIT_NAMES}
+    n = {s: _count(default, s) for s in SPLIT_NAMES}
     assert 800 <= n["source_train"] <= 1500 and 80 <= n["source_val"] <= 150
     for s in ("target", "large", "small"):
-        assert 4 <= default.scenes(s) <= 6 and 4 <= default.views(s) <= 8
-    assert sum(smoke.scenes(s) * smoke.views(s) for s in SPLIT_NAMES) <= 60  # builds in seconds
-    assert all(paper.scenes(s) >= default.scenes(s) for s in SPLIT_NAMES)
+        assert 20 <= n[s] <= 60, n
+        plan = split_plan(default, s)
+        # OmniScenes' share of the images near the paper's aggregation weights (0.58-0.75).
+        omni = sum(r.views for r in plan if r.domain == "omniscenes") / n[s]
+        assert 0.5 <= omni <= 0.8, (s, omni)
+        assert {r.domain for r in plan} == {"stanford", "omniscenes"}
+    assert sum(_count(smoke, s) for s in SPLIT_NAMES) <= 60  # builds in seconds
+    assert all(_count(paper, s) >= _count(default, s) for s in SPLIT_NAMES)
 
 
-def test_plan_sizes_styles_and_disjoint_seeds():
+def test_plan_layouts_styles_and_disjoint_seeds():
     config = DATA_PRESETS["default"]
     plans = {s: split_plan(config, s) for s in SPLIT_NAMES}
-    sizes = [size for _, size, _ in plans["source_train"]]
-    assert set(sizes) <= {"small", "medium"} and 0.75 <= sizes.count("medium") / len(sizes) <= 0.97
-    assert {(size, style) for _, size, style in plans["target"]} == {("medium", "target")}
-    assert {(size, style) for _, size, style in plans["large"]} == {("large", "target")}
-    assert {(size, style) for _, size, style in plans["small"]} == {("small", "target")}
-    seeds = [seed for plan in plans.values() for seed, _, _ in plan]
+    kinds = [(room.layout, room.size) for room in plans["source_train"]]
+    assert set(kinds) == {(lay, size) for lay, size, _ in SOURCE_DOMAIN.layouts["source"]}
+    assert 0.5 <= kinds.count(("room", "medium")) / len(kinds) <= 0.75
+    assert {(r.style, r.domain) for r in plans["source_train"]} == {("varied", "matterport")}
+    for split in ("target", "large", "small"):
+        for room in plans[split]:
+            domain = TARGET_DOMAINS[room.domain]
+            assert room.style == domain.style
+            assert (room.layout, room.size) in {(lay, size) for lay, size, _ in domain.layouts[split]}
+            assert room.dataset_id == config.dataset_names.index(room.domain)
+    assert {r.layout for r in plans["large"]} <= {"corridor", "auditorium", "banquet"}
+    assert {r.layout for r in plans["small"] if r.domain == "stanford"} == {"utility"}
+    seeds = [room.seed for plan in plans.values() for room in plan]
     assert len(set(seeds)) == len(seeds), "two splits share a scene"
-    # A split does not depend on another split's count.
+    # A split does not depend on another split's count, nor one domain's rooms on another's.
     more = dataclasses.replace(config, source_train_scenes=config.source_train_scenes + 7)
     assert split_plan(more, "target") == plans["target"]
+    grown = dataclasses.replace(config, targets=(config.targets[0], dataclasses.replace(config.targets[1], scenes=(5, 1, 2))))
+    stanford = [r for r in split_plan(grown, "target") if r.domain == "stanford"]
+    assert stanford == [r for r in plans["target"] if r.domain == "stanford"]
 
 
 def test_config_validation():
     with pytest.raises(ValueError, match="width = 2 height"):
         DataConfig(height=32, width=32)
-    with pytest.raises(ValueError, match="target_scenes"):
-        DataConfig(target_scenes=0)
+    with pytest.raises(ValueError, match="no room"):
+        DataConfig(targets=(TargetSpec("stanford", (0, 1, 1), (2, 3)),))
+    with pytest.raises(ValueError, match="TargetSpec.domain"):
+        TargetSpec("matterport", (1, 1, 1), (2, 3))
+    with pytest.raises(ValueError, match="TargetSpec.views"):
+        TargetSpec("stanford", (1, 1, 1), (3, 2))
+    with pytest.raises(ValueError, match="twice"):
+        DataConfig(targets=(TargetSpec("stanford", (1, 1, 1), (2, 3)),) * 2)
+    with pytest.raises(ValueError, match="source_style"):
+        DataConfig(source_style="baroque")
     with pytest.raises(TypeError, match="height"):
         DataConfig(height=32.0, width=64)
     with pytest.raises(ValueError, match="unknown split"):
-        TINY.scenes("test")
+        split_plan(TINY, "test")
     with pytest.raises(ValueError, match="unknown data preset"):
         load_splits("huge")
 
@@ -72,18 +100,34 @@ def test_split_contents(built):
     _, out, flags = built
     assert all(flags.values())
     for name, split in out.items():
-        n = TINY.scenes(name) * TINY.views(name)
+        plan = split_plan(TINY, name)
+        n = sum(room.views for room in plan)
         assert isinstance(split, Split) and split.name == name and len(split) == n
         assert split.images.shape == (n, 16, 32, 3) and split.images.dtype == np.float32
         assert split.depths.shape == (n, 16, 32) and split.depths.dtype == np.float32
         # Quantised as a camera gives it: every value is q / 255.
         q = split.images * 255.0
         np.testing.assert_allclose(q, np.round(q), atol=1e-3)
-        assert np.all(split.depths > 0), "closed rooms: every ray hits"
-        np.testing.assert_array_equal(split.scene_ids, np.repeat(np.arange(TINY.scenes(name)), TINY.views(name)))
-        assert np.all(split.positions[:, 2] >= 1.0 - 1e-6)
-    mean_depth = {name: out[name].depths.mean() for name in ("small", "target", "large")}
-    assert mean_depth["small"] < mean_depth["target"] < mean_depth["large"], mean_depth
+        assert np.all(split.depths > 0), "closed rooms: every ray hits, masked pixels keep their depth"
+        np.testing.assert_array_equal(split.scene_ids, np.repeat(np.arange(len(plan)), [r.views for r in plan]))
+        np.testing.assert_array_equal(split.dataset_ids, np.repeat([r.dataset_id for r in plan], [r.views for r in plan]))
+        expected_names = ("matterport",) if name.startswith("source") else ("stanford", "omniscenes")
+        assert split.dataset_names == expected_names
+    for name in ("target", "large", "small"):
+        split = out[name]
+        stanford, omni = split.dataset_ids == 0, split.dataset_ids == 1
+        # Stanford: tripod heights, black polar caps in the image (top row all black).
+        assert np.all((split.positions[stanford, 2] >= 1.35 - 1e-6) & (split.positions[stanford, 2] <= 1.65 + 1e-6))
+        assert np.all(split.images[stanford][:, 0] == 0) and np.all(split.images[stanford][:, -1] == 0)
+        # OmniScenes: one low robot height per room, the robot's dark body at the nadir only.
+        heights = split.positions[omni, 2]
+        assert np.all((heights >= 0.7 - 1e-6) & (heights <= 0.9 + 1e-6)) and np.ptp(heights) < 1e-6
+        bottom = split.images[omni][:, -1]
+        assert np.all(bottom < 60 / 255) and np.any(split.images[omni][:, 0] > 60 / 255)
+        # Frames along a path: consecutive positions at most one step (0.6 m) apart.
+        steps = np.linalg.norm(np.diff(split.positions[omni, :2], axis=0), axis=1)
+        assert np.all(steps <= 0.6 + 1e-5), steps
+    assert out["large"].depths.max() > 10.0 > out["small"].depths.max()
 
 
 def test_second_load_reads_the_cache(built):
@@ -158,27 +202,24 @@ def test_cache_location_and_key(tmp_path, monkeypatch):
 
 
 def test_progress_bar_is_shown(tmp_path, capsys):
-    config = dataclasses.replace(TINY, target_scenes=1, target_views_per_scene=1)
+    config = dataclasses.replace(TINY, targets=(TargetSpec("stanford", (1, 1, 1), (1, 1)),))
     load_split(config, "target", cache_dir=tmp_path, progress=True)
     assert "rendering target" in capsys.readouterr().err
 
 
-def test_source_and_target_really_differ():
-    # The style gap a source-trained network meets: target images are cooler (blue minus
-    # red) and busier (stronger pixel-to-pixel gradients) than source images.
-    config = DataConfig(height=32, width=64, seed=3, source_train_scenes=1, source_val_scenes=4, target_scenes=4,
-                        large_scenes=1, small_scenes=1, views_per_scene=2, target_views_per_scene=2)
+def test_source_styles_vary_more_than_a_target_domains():
+    # The source plays Matterport3D (~90 buildings in every taste): its rooms' mean colours
+    # spread wider than the rooms of one target data set, which share a building style.
+    config = DataConfig(height=16, width=32, seed=3, source_train_scenes=1, source_val_scenes=8, views_per_scene=1,
+                        targets=(TargetSpec("stanford", (8, 1, 1), (1, 1)),))
     source = build_split(config, "source_val", progress=False).images
     target = build_split(config, "target", progress=False).images
+    rows = slice(3, -3)  # below and above the caps
 
-    def coolness(x):
-        return float(np.mean(x[..., 2] - x[..., 0]))
+    def spread(x):
+        return float(np.linalg.norm(np.std(x[:, rows].mean(axis=(1, 2)), axis=0)))
 
-    def busyness(x):
-        return float(np.mean(np.abs(np.diff(x, axis=2))))
-
-    assert coolness(target) > coolness(source) + 0.1, (coolness(source), coolness(target))  # measured 0.17–0.32
-    assert busyness(target) > 1.1 * busyness(source), (busyness(source), busyness(target))  # measured 1.22–1.73
+    assert spread(source) > 1.5 * spread(target), (spread(source), spread(target))
 
 
 def test_split_validation():
@@ -192,3 +233,7 @@ def test_split_validation():
         Split(**{**good, "images": np.zeros((2, 4, 8, 3), np.uint8)})
     with pytest.raises(ValueError, match="scene_ids"):
         Split(**{**good, "scene_ids": np.zeros(3, np.int32)})
+    with pytest.raises(ValueError, match="dataset_ids must index"):
+        Split(**good, dataset_ids=np.array([0, 1], np.int32))
+    two = Split(**good, dataset_ids=np.array([0, 1], np.int32), dataset_names=("a", "b"))
+    assert list(two.subset([1]).dataset_ids) == [1]

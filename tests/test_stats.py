@@ -43,3 +43,18 @@ def test_room_means_average_seeds_and_need_every_record():
     records = [{"scene_mae": {"3": 1.0, "5": 2.0}}, {"scene_mae": {"3": 3.0, "5": 4.0}}]
     assert room_means(records) == {"3": 2.0, "5": 3.0}
     assert room_means(records + [{"MAE": 1.0}]) == {}
+
+
+def test_rank_agreement_matches_scipy():
+    # The report's Kendall τ-b and Spearman ρ (issue 17's bar) against scipy's, ties included.
+    from scipy import stats as scipy_stats
+
+    from experiments.report import _kendall_tau, _spearman_rho
+
+    rng = np.random.default_rng(0)
+    for trial in range(20):
+        a = rng.integers(0, 6, size=12).astype(float)  # many ties
+        b = a + rng.normal(0, 2, size=12) if trial % 2 else rng.integers(0, 4, size=12).astype(float)
+        np.testing.assert_allclose(_kendall_tau(a, b), scipy_stats.kendalltau(a, b).statistic, atol=1e-12)
+        np.testing.assert_allclose(_spearman_rho(a, b), scipy_stats.spearmanr(a, b).statistic, atol=1e-12)
+    assert _kendall_tau([1, 2, 3], [3, 2, 1]) == -1.0

@@ -178,7 +178,7 @@ def test_a_changed_config_on_a_finished_run_is_an_error(smoke_run):
 
 @pytest.mark.parametrize("assignment, message", [
     ("learning_rate=abc", "cannot read 'abc'"),
-    ("learning_rate=-1e-2", "must be >= 0"),
+    ("learning_rate=-1e-2", "learning_rate must be .*>= 0, got -0.01"),
     ("views.nope=1", "no field 'nope'"),
     ("views=3", "is a group"),
     ("mask.drop_fraction=lots", "cannot read 'lots'"),

@@ -22,6 +22,10 @@ BRANCH_BIAS = {"none": 1.75, "stretch": 0.5}
 # of a 1×1 conv, so scaling that conv's kernel and bias scales every depth exactly — the same
 # surfaces, at the scale of a small room.
 STRETCH_DEPTH_SCALE = 0.5
+# The target room the steps are timed on: the shipped network (8038f10ec5ee) predicts it at a
+# mean range of 1.8 m, mid-way in the medium band, so the plain checkpoint leaves the stretch
+# branch out and the scaled one (0.9 m) takes it (tests/test_bench.py checks both after a retrain).
+STEP_ROOM_SEED = 102
 
 
 def rendered_batch(num: int, height: int, width: int, *, style: str = "target", size: str = "medium",
@@ -58,7 +62,7 @@ def network_variables(model, *, depth_bias: Optional[float] = None) -> dict:
 
 def step_batch(method, b: int, height: int, width: int) -> Dict[str, Any]:
     """A batch for ``method``'s step: rendered target images (+ what the method requires)."""
-    images, depths = rendered_batch(b, height, width, style="target", seed=100)
+    images, depths = rendered_batch(b, height, width, style="target", seed=STEP_ROOM_SEED)
     batch = {"images": jnp.asarray(images), "weights": jnp.ones((b,), jnp.float32)}
     if "depths" in method.requires:
         batch["depths"] = jnp.asarray(depths)

@@ -10,9 +10,11 @@
 """
 
 from pcal_jax.data.render import cast_rays, render_panorama, sample_camera_positions
-from pcal_jax.data.scenes import STYLES, IndoorScene, SceneStyle, make_scene
+from pcal_jax.data.domains import TARGET_DOMAINS, place_cameras
+from pcal_jax.data.scenes import LAYOUTS, STYLES, IndoorScene, SceneStyle, make_scene
 from pcal_jax.data.splits import (
     DATA_PRESETS,
+    TargetSpec,
     DATA_VERSION,
     SPLIT_NAMES,
     DataConfig,
@@ -29,6 +31,10 @@ __all__ = [
     "IndoorScene",
     "SceneStyle",
     "STYLES",
+    "LAYOUTS",
+    "TARGET_DOMAINS",
+    "place_cameras",
+    "TargetSpec",
     "render_panorama",
     "sample_camera_positions",
     "cast_rays",

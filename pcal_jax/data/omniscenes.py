@@ -83,6 +83,11 @@ def cloud_path(omniscenes_root: Path, room_type: str, room_no: str) -> Path:
     return Path(omniscenes_root) / "pcd" / f"{room_type}_{room_no}.txt"
 
 
+def _check_split(split: str) -> None:
+    if not isinstance(split, str) or not _SPLIT_PATTERN.match(split):
+        raise ValueError(f"OmniScenes split must be a folder prefix like 'turtlebot', got {split!r}")
+
+
 def list_omniscenes_frames(omniscenes_root: str | os.PathLike, *, split: str = "turtlebot") -> List[Frame]:
     """Every panorama of ``{split}_pano`` with its pose, in the official (sorted-path) order.
 
@@ -90,8 +95,7 @@ def list_omniscenes_frames(omniscenes_root: str | os.PathLike, *, split: str = "
       FileNotFoundError: a missing folder, pose file or room point cloud (named).
       RealDataError: a file or folder that does not fit the layout, or a malformed pose (named).
     """
-    if not isinstance(split, str) or not _SPLIT_PATTERN.match(split):
-        raise ValueError(f"OmniScenes split must be a folder prefix like 'turtlebot', got {split!r}")
+    _check_split(split)
     root = Path(omniscenes_root)
     pano = root / f"{split}_pano"
     if not pano.is_dir():
@@ -122,5 +126,6 @@ def load_omniscenes(root: str | os.PathLike, *, height: int, width: int, split: 
                     **kwargs) -> Dict[str, Split]:
     """OmniScenes' ``{split}_pano`` captures as ``{"target", "large", "small"}`` splits; ``kwargs``
     as ``pcal_jax.data.real.load_real_dataset``, which calls this."""
+    _check_split(split)  # before any file is read, as load_frames checks the other arguments
     return load_frames("omniscenes", root, functools.partial(list_omniscenes_frames, split=split), height=height,
                        width=width, **kwargs)

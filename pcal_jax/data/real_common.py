@@ -65,7 +65,7 @@ import numpy as np
 from PIL import Image, UnidentifiedImageError
 from tqdm.auto import tqdm
 
-from pcal_jax import io, sphere
+from pcal_jax import io, sphere, validate
 from pcal_jax.data.splits import Split, default_cache_dir
 
 __all__ = [
@@ -149,20 +149,34 @@ class Frame(NamedTuple):
 # --------------------------------------------------------------------------- geometry
 
 
+def _check_finite(where: str, name: str, values: np.ndarray) -> None:
+    bad = ~np.isfinite(values)
+    if bad.any():
+        first = tuple(int(i) for i in np.argwhere(bad)[0])
+        raise ValueError(f"{where}: {name} must be finite, got {int(bad.sum())} NaN/inf of {values.size} values "
+                         f"(first at index {first})")
+
+
 def camera_points(xyz: np.ndarray, translation: np.ndarray, rotation: np.ndarray) -> np.ndarray:
     """World points (N, 3) -> our camera frame (N, 3) float64: ``OFFICIAL_TO_OURS · R (x − t)``.
 
     ``(xyz − t) Rᵀ`` is the official camera frame (``dataset.read_stanford`` /
     ``read_omniscenes``); the subtraction is done in float64 because real clouds sit far from
     their frame's origin (Stanford areas span tens of metres).
+
+    Checked: the shapes (xyz (N, 3), translation (3,), rotation (3, 3)); every value finite.
     """
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
         raise ValueError(f"camera_points expects points (N, 3), got shape {xyz.shape}")
-    translation = np.asarray(translation, dtype=np.float64).reshape(3)
+    translation = np.asarray(translation, dtype=np.float64)
+    if translation.shape != (3,):
+        raise ValueError(f"camera_points expects a (3,) translation, got shape {translation.shape}")
     rotation = np.asarray(rotation, dtype=np.float64)
     if rotation.shape != (3, 3):
         raise ValueError(f"camera_points expects a (3, 3) rotation, got shape {rotation.shape}")
+    for name, values in (("xyz", xyz), ("translation", translation), ("rotation", rotation)):
+        _check_finite("camera_points", name, values)
     return (xyz - translation) @ (OFFICIAL_TO_OURS @ rotation).T
 
 
@@ -197,12 +211,15 @@ def project_depth(points: np.ndarray, *, height: int, width: int, chunk_size: in
     Returns:
       (H, W) float32 range in metres of the nearest point whose direction falls in each
       pixel (nearest pixel centre), 0 where no point falls.
+
+    Checked: points (N, 3) and finite; height, width, chunk_size positive integers.
     """
     points = np.asarray(points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"project_depth expects points (N, 3), got shape {points.shape}")
-    if height < 1 or width < 1 or chunk_size < 1:
-        raise ValueError(f"project_depth needs positive height, width, chunk_size, got {height}, {width}, {chunk_size}")
+    for name, value in (("height", height), ("width", width), ("chunk_size", chunk_size)):
+        validate.number(f"project_depth: {name}", value, integer=True, positive=True)
+    _check_finite("project_depth", "points", np.asarray(points, dtype=np.float64))
     flat = jnp.full((height * width,), jnp.inf, dtype=jnp.float32)
     for start in range(0, len(points), chunk_size):
         chunk = points[start : start + chunk_size].astype(np.float32)
@@ -222,8 +239,7 @@ def quantile_box(xyz: np.ndarray, *, quantile: float = 0.05) -> Tuple[np.ndarray
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or len(xyz) == 0:
         raise ValueError(f"quantile_box expects a non-empty (N, 3) cloud, got shape {xyz.shape}")
-    if not 0.0 <= quantile < 0.5:
-        raise ValueError(f"quantile must be in [0, 0.5), got {quantile}")
+    validate.number("quantile_box: quantile", quantile, low=0, high=0.5, high_open=True)
     n = len(xyz)
     ranks = [min(int(n * quantile), n - 1), min(int(n * (1.0 - quantile)), n - 1)]
     ordered = np.partition(xyz, ranks, axis=0)
@@ -231,8 +247,13 @@ def quantile_box(xyz: np.ndarray, *, quantile: float = 0.05) -> Tuple[np.ndarray
 
 
 def in_box(position: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> bool:
-    """True when ``lo < position < hi`` on every axis (strict, as ``utils.out_of_room``)."""
-    position = np.asarray(position).reshape(3)
+    """True when ``lo < position < hi`` on every axis (strict, as ``utils.out_of_room``).
+
+    Checked: all three (3,) (a position with NaN is never inside)."""
+    position, lo, hi = np.asarray(position), np.asarray(lo), np.asarray(hi)
+    for name, value in (("position", position), ("lo", lo), ("hi", hi)):
+        if value.shape != (3,):
+            raise ValueError(f"in_box: {name} must be a (3,) point, got shape {value.shape}")
     return bool(np.all((lo < position) & (position < hi)))
 
 
@@ -319,6 +340,8 @@ def resize_image(image: np.ndarray, height: int, width: int, *, method: str = "l
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"resize_image expects a uint8 (h, w, 3) image, got {image.dtype} {image.shape}")
+    validate.number("resize_image: height", height, integer=True, positive=True)
+    validate.number("resize_image: width", width, integer=True, positive=True)
     if method == "linear":
         out = _resize_axis_linear(_resize_axis_linear(image, height, 0), width, 1).astype(np.float64)
         return np.clip(np.floor(out + 0.5), 0, 255).astype(np.uint8)
@@ -356,12 +379,43 @@ def _normalise(name: str) -> str:
     return re.sub(r"[^0-9a-z]", "", name.lower())
 
 
+def _check_categories(categories) -> None:
+    """``categories`` maps "large" / "small" to sequences of room-type prefixes (strings)."""
+    if not isinstance(categories, Mapping):
+        raise TypeError(f"categories must map 'large' / 'small' to room-type prefixes, got {type(categories).__name__}")
+    unknown = set(categories) - {"large", "small"}
+    if unknown:
+        raise ValueError(f"categories may only name 'large' and 'small', got {sorted(unknown)}")
+    for category, prefixes in categories.items():
+        if isinstance(prefixes, str) or not all(isinstance(p, str) for p in prefixes):
+            raise TypeError(f"categories[{category!r}] must be a sequence of room-type prefixes (strings), "
+                            f"got {prefixes!r}")
+
+
+def _check_load_options(*, height, width, quantile: float = 0.05, resize: str = "linear", progress: bool = True,
+                       cache_dir=None, categories=None) -> None:
+    """The loaders' arguments, checked before any file is read (each error names the argument):
+    the working size (integers >= 2, width = 2 height), ``quantile`` in [0, 0.5), ``resize``
+    ``"linear"`` or ``"area"``, ``progress`` a bool, ``cache_dir`` a path or None,
+    ``categories`` as :func:`room_category` takes them or None."""
+    _check_size(height, width)
+    validate.number("quantile", quantile, low=0, high=0.5, high_open=True)
+    if resize not in ("linear", "area"):
+        raise ValueError(f"unknown resize method {resize!r}; expected 'linear' or 'area'")
+    validate.flag("progress", progress)
+    if cache_dir is not None and not isinstance(cache_dir, (str, os.PathLike)):
+        raise TypeError(f"cache_dir must be a path or None, got {type(cache_dir).__name__}")
+    if categories is not None:
+        _check_categories(categories)
+
+
 def room_category(room_type: str, categories: Mapping[str, Sequence[str]]) -> Optional[str]:
     """The category (``"large"`` / ``"small"``) whose prefixes match ``room_type``, or None.
 
     Case and non-alphanumerics are ignored: ``"storage_room"`` matches ``"storageRoom"``,
     ``"wc"`` matches ``"WC"``, ``"wedding"`` matches ``"weddingHall"``.
     """
+    _check_categories(categories)
     name = _normalise(room_type)
     found = [c for c, prefixes in categories.items() if any(name.startswith(_normalise(p)) for p in prefixes)]
     if len(found) > 1:
@@ -426,8 +480,7 @@ def frame_depth(frame: Frame, xyz: np.ndarray, box: Tuple[np.ndarray, np.ndarray
 
 def _check_size(height: int, width: int) -> None:
     for name, value in (("height", height), ("width", width)):
-        if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 2:
-            raise ValueError(f"{name} must be an integer >= 2, got {value!r}")
+        validate.number(name, value, integer=True, low=2)
     if width != 2 * height:
         raise ValueError(f"an equirectangular working size needs width = 2 height, got {height}x{width}")
 
@@ -548,10 +601,8 @@ def load_frames(name: str, root: str | os.PathLike, list_frames: Callable[[Path]
       options: ``height``, ``width`` and optionally ``progress``, ``cache_dir``, ``quantile``,
         ``resize`` of :func:`build_real_splits` (``pcal_jax.data.real.load_real_dataset`` documents them).
     """
+    _check_load_options(categories=categories, **options)
     dataset_root = _dataset_root(name, root)
     frames = list_frames(dataset_root)
     categories = ROOM_CATEGORIES[name] if categories is None else categories
-    unknown = set(categories) - {"large", "small"}
-    if unknown:
-        raise ValueError(f"categories may only name 'large' and 'small', got {sorted(unknown)}")
     return build_real_splits(frames, dataset=name, dataset_root=dataset_root, categories=categories, **options)

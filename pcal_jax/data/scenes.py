@@ -39,6 +39,10 @@ __all__ = [
     "SIZES",
     "SceneStyle",
     "STYLES",
+    "STYLE_SAMPLERS",
+    "LAYOUTS",
+    "HOTEL_STYLE",
+    "sample_style",
     "Materials",
     "IndoorScene",
     "make_scene",
@@ -136,7 +140,76 @@ TARGET_STYLE = SceneStyle(
     light_spacing=4.5,
 )
 
-STYLES: Mapping[str, SceneStyle] = {"source": SOURCE_STYLE, "target": TARGET_STYLE}
+# Hotel: the role of OmniScenes (hotel rooms, a traditional Korean room, wedding halls; the
+# repository's sample panoramas): cream and beige walls, wallpaper stripes and wood
+# panelling, patterned carpets, dark wood furniture, warm and bright light.
+HOTEL_STYLE = SceneStyle(
+    name="hotel",
+    wall_colors=((0.90, 0.86, 0.76), (0.84, 0.78, 0.66), (0.93, 0.91, 0.86), (0.70, 0.58, 0.44), (0.78, 0.72, 0.62)),
+    floor_colors=((0.52, 0.40, 0.30), (0.30, 0.30, 0.48), (0.62, 0.54, 0.44), (0.40, 0.22, 0.18)),
+    ceiling_colors=((0.95, 0.94, 0.90), (0.88, 0.86, 0.80)),
+    furniture_colors=((0.42, 0.28, 0.18), (0.62, 0.46, 0.30), (0.86, 0.84, 0.80), (0.30, 0.20, 0.14), (0.20, 0.40, 0.38)),
+    wall_textures=(0.40, 0.30, 0.0, 0.10, 0.20),
+    floor_textures=(0.10, 0.0, 0.20, 0.45, 0.25),
+    ceiling_textures=(0.80, 0.0, 0.10, 0.10, 0.0),
+    furniture_textures=(0.35, 0.05, 0.0, 0.10, 0.50),
+    frequency=(1.0, 5.0),
+    contrast=(0.15, 0.55),
+    furniture_density=0.13,
+    light_color=(1.0, 0.88, 0.72),
+    light_power=(1.0, 1.4),
+    ambient=(0.12, 0.18),
+    light_spacing=3.0,
+)
+
+STYLES: Mapping[str, SceneStyle] = {"source": SOURCE_STYLE, "target": TARGET_STYLE, "hotel": HOTEL_STYLE}
+# Styles drawn afresh for every scene from the scene's own random stream: ``"varied"`` is the
+# source domain's (Matterport3D spans ~90 buildings of homes in every taste: a network
+# pretrained on it has seen many palettes, textures and lights, not one).
+STYLE_SAMPLERS = ("varied",)
+
+
+def _hsv(h: float, s: float, v: float) -> Tuple[float, float, float]:
+    """An HSV colour (all in [0, 1]) as display RGB."""
+    i = int(h * 6.0) % 6
+    f = h * 6.0 - np.floor(h * 6.0)
+    p, q, t = v * (1 - s), v * (1 - f * s), v * (1 - (1 - f) * s)
+    return [(v, t, p), (q, v, p), (p, v, t), (p, q, v), (t, p, v), (v, p, q)][i]
+
+
+def sample_style(rng: np.random.Generator, name: str = "varied") -> SceneStyle:
+    """A random :class:`SceneStyle`: palettes around random hues, random texture mixes,
+    frequencies, contrast, clutter and light from warm to cool. Covers the fixed styles'
+    ranges (their palettes, frequencies 0.6-8 cycles/m, contrast up to 0.8)."""
+
+    def palette(n, sat, val, hue=None):
+        base = rng.uniform() if hue is None else hue
+        return tuple(_hsv((base + rng.normal(0, 0.08)) % 1.0 if rng.random() < 0.7 else rng.uniform(),
+                          rng.uniform(*sat), rng.uniform(*val)) for _ in range(n))
+
+    freq_lo = float(np.exp(rng.uniform(np.log(0.5), np.log(2.5))))
+    contrast_lo = float(rng.uniform(0.05, 0.4))
+    warmth = float(rng.uniform())
+    light = np.array([1.0, 0.84, 0.64]) * (1 - warmth) + np.array([0.78, 0.88, 1.0]) * warmth
+    power_lo, ambient_lo = float(rng.uniform(0.6, 1.4)), float(rng.uniform(0.06, 0.2))
+    return SceneStyle(
+        name=name,
+        wall_colors=palette(4, (0.0, 0.4), (0.45, 0.95)),
+        floor_colors=palette(4, (0.05, 0.6), (0.18, 0.75)),
+        ceiling_colors=palette(2, (0.0, 0.15), (0.65, 0.97)),
+        furniture_colors=palette(5, (0.0, 0.85), (0.08, 0.9), hue=None),
+        wall_textures=tuple(rng.dirichlet(np.ones(len(TEXTURE_KINDS)))),
+        floor_textures=tuple(rng.dirichlet(np.ones(len(TEXTURE_KINDS)))),
+        ceiling_textures=tuple(rng.dirichlet([4.0, 0.5, 1.0, 1.0, 0.3])),
+        furniture_textures=tuple(rng.dirichlet(np.ones(len(TEXTURE_KINDS)))),
+        frequency=(freq_lo, freq_lo * float(rng.uniform(2.0, 5.0))),
+        contrast=(contrast_lo, contrast_lo + float(rng.uniform(0.1, 0.45))),
+        furniture_density=float(rng.uniform(0.06, 0.18)),
+        light_color=tuple(float(c) for c in light / light.max()),
+        light_power=(power_lo, power_lo * float(rng.uniform(1.1, 1.4))),
+        ambient=(ambient_lo, ambient_lo * float(rng.uniform(1.1, 1.4))),
+        light_spacing=float(rng.uniform(3.0, 5.0)),
+    )
 
 
 class _SizeSpec(NamedTuple):
@@ -353,28 +426,61 @@ class _Palette:
         return self.builder.material(kind, tuple(float(c) for c in a), b, frequency, angle, seed)
 
 
-def _scene_rng(seed: int, size: str, style: str) -> np.random.Generator:
-    # Mix size and style into the seed so that, e.g., target scene 3 is not source scene 3
-    # re-painted. crc32 is stable across processes (unlike hash()).
-    return np.random.default_rng([int(seed) & 0xFFFFFFFF, SIZES.index(size), zlib.crc32(style.encode("utf-8"))])
+def _scene_rng(seed: int, size: str, style: str, layout: str = "room") -> np.random.Generator:
+    # Mix size, style and layout into the seed so that, e.g., target scene 3 is not source
+    # scene 3 re-painted. crc32 is stable across processes (unlike hash()). The plain room
+    # keeps the stream it always had.
+    key = [int(seed) & 0xFFFFFFFF, SIZES.index(size), zlib.crc32(style.encode("utf-8"))]
+    if layout != "room":
+        key.append(zlib.crc32(layout.encode("utf-8")))
+    return np.random.default_rng(key)
 
 
-def _resolve_style(style) -> SceneStyle:
+def _resolve_style(style, rng: np.random.Generator) -> SceneStyle:
     if isinstance(style, SceneStyle):
         return style
     if isinstance(style, str) and style in STYLES:
         return STYLES[style]
-    raise ValueError(f"unknown scene style {style!r}; expected one of {sorted(STYLES)} or a SceneStyle")
+    if isinstance(style, str) and style in STYLE_SAMPLERS:
+        return sample_style(rng, style)
+    raise ValueError(f"unknown scene style {style!r}; expected one of {sorted(STYLES) + list(STYLE_SAMPLERS)} or a SceneStyle")
 
 
-def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScene:
-    """Build one procedural indoor scene, deterministically from ``(seed, size, style)``.
+# Layout -> the sizes it comes in. "room": the rectangle / L room of any size (homes, offices,
+# hotel rooms); the others are the building types whose geometry differs most from a room:
+# hallways (long and narrow), auditoriums (tiered seating before a stage), banquet / wedding
+# halls (round tables either side of an aisle), utility rooms (storage, pantry, copy room:
+# small, every wall lined with shelves and cabinets).
+LAYOUTS: Mapping[str, Tuple[str, ...]] = {
+    "room": SIZES,
+    "corridor": ("large",),
+    "auditorium": ("large",),
+    "banquet": ("large",),
+    "utility": ("small",),
+}
+
+_LAYOUT_SPECS = {
+    "corridor": _SizeSpec((1.6, 3.0), (2.5, 3.2), 0.0, (2, 4), (0.8, 1.1), 4, 0.0, 10, 1.0),
+    "auditorium": _SizeSpec((12.0, 22.0), (4.5, 7.0), 0.0, (1, 3), (1.6, 2.4), 0, 0.0, 12, 1.4),
+    "banquet": _SizeSpec((14.0, 26.0), (4.5, 7.5), 0.0, (1, 3), (1.8, 3.0), 0, 0.0, 12, 1.4),
+    "utility": _SizeSpec((1.6, 3.2), (2.3, 2.8), 0.0, (1, 1), (0.7, 0.9), 7, 0.0, 1, 0.6),
+}
+
+
+def make_scene(seed: int, *, size: str = "medium", style="source", layout: str = "room") -> IndoorScene:
+    """Build one procedural indoor scene, deterministically from ``(seed, size, style, layout)``.
 
     Args:
       seed: any non-negative integer.
       size: ``"small"`` (plan sides ≈ 1.5–3 m, ceiling 2.2–2.6 m), ``"medium"`` (3–8 m,
         2.4–3.0 m) or ``"large"`` (halls 10–25 m, 3.5–6 m, usually with columns).
-      style: ``"source"``, ``"target"`` or a :class:`SceneStyle`.
+      style: a name in ``STYLES`` (fixed palettes), ``"varied"`` (a style drawn for this
+        scene, ``sample_style``) or a :class:`SceneStyle`.
+      layout: ``"room"`` (any size) or one of the building types of ``LAYOUTS``:
+        ``"corridor"`` (1.6–3 m × 12–30 m), ``"auditorium"`` (12–22 m, tiered seat rows
+        before a stage), ``"banquet"`` (14–26 m, round tables either side of a central aisle,
+        a stage at one end) — all ``size="large"`` — and ``"utility"`` (``size="small"``, shelves
+        and cabinets on the walls).
 
     Returns:
       An :class:`IndoorScene`.
@@ -383,20 +489,30 @@ def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScen
         raise ValueError(f"make_scene seed must be a non-negative integer, got {seed!r}")
     if size not in _SIZE_SPECS:
         raise ValueError(f"unknown scene size {size!r}; expected one of {SIZES}")
-    style_obj = _resolve_style(style)
-    spec = _SIZE_SPECS[size]
-    rng = _scene_rng(int(seed), size, style_obj.name)
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown scene layout {layout!r}; expected one of {tuple(LAYOUTS)}")
+    if size not in LAYOUTS[layout]:
+        raise ValueError(f"layout {layout!r} comes in size {' or '.join(LAYOUTS[layout])}, got size={size!r}")
+    style_name = style.name if isinstance(style, SceneStyle) else str(style)
+    rng = _scene_rng(int(seed), size, style_name, layout)
+    style_obj = _resolve_style(style, rng)
+    spec = _SIZE_SPECS[size] if layout == "room" else _LAYOUT_SPECS[layout]
     builder = _Builder()
     palette = _Palette(style_obj, rng, builder)
 
     # ---- plan: a W × D rectangle centred at the origin, optionally minus its (+x, +y) corner.
-    width, depth = rng.uniform(*spec.side, size=2)
-    aspect = max(width, depth) / min(width, depth)
-    if aspect > 2.5:  # avoid corridors: pull the long side in
-        if width > depth:
-            width = depth * 2.5
-        else:
-            depth = width * 2.5
+    if layout == "corridor":  # width across, length along y
+        width, depth = float(rng.uniform(*spec.side)), float(rng.uniform(12.0, 30.0))
+    else:
+        width, depth = rng.uniform(*spec.side, size=2)
+        aspect = max(width, depth) / min(width, depth)
+        if aspect > 2.5:  # avoid corridors: pull the long side in
+            if width > depth:
+                width = depth * 2.5
+            else:
+                depth = width * 2.5
+    if layout in ("auditorium", "banquet") and width > depth:
+        width, depth = depth, width  # the stage end is at +y, the long axis
     ceiling = float(rng.uniform(*spec.ceiling))
     x0, x1, y0, y1 = -width / 2, width / 2, -depth / 2, depth / 2
     l_shape = rng.random() < spec.l_shape
@@ -411,6 +527,10 @@ def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScen
         polygon = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
         floor_rects = np.array([[x0, y0, x1, y1]])
         outer_edges = [0, 1, 2, 3]
+        if layout == "corridor":
+            outer_edges = [1, 3, 1, 3, 0, 2]  # doors mostly along the long sides (edges 1, 3)
+        elif layout in ("auditorium", "banquet"):
+            outer_edges = [0, 1, 3]  # not behind the stage (edge 2, at +y)
 
     wall_mat = palette.draw(style_obj.wall_colors, style_obj.wall_textures)
     floor_mat = palette.draw(style_obj.floor_colors, style_obj.floor_textures)
@@ -420,21 +540,23 @@ def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScen
 
     # ---- doorways on outer edges, each opening onto a closed vestibule.
     n_doors = int(rng.integers(spec.doors[0], spec.doors[1] + 1))
-    door_edges = rng.permutation(outer_edges)[:n_doors]
-    doors = {}  # edge index -> (start, end) along the edge from its first vertex
+    doors = {}  # edge index -> list of (start, end) along the edge from its first vertex
     blocked = []  # door clearance zones: no furniture there (cameras may stand there)
     door_mat = palette.draw(style_obj.wall_colors, style_obj.wall_textures)
     vestibule_floor = palette.draw(style_obj.floor_colors, style_obj.floor_textures)
-    for e in door_edges:
+    for e in rng.permutation(outer_edges)[:n_doors]:
+        e = int(e)
         p, q = np.array(polygon[e]), np.array(polygon[(e + 1) % len(polygon)])
         length = float(np.linalg.norm(q - p))
         door_w = float(rng.uniform(*spec.door_width))
-        if length < door_w + 0.8:
+        if length < door_w + 0.8 or e in doors:
             continue
         start = float(rng.uniform(0.4, length - door_w - 0.4))
         doors[e] = (start, start + door_w)
 
     door_h = float(min(ceiling - 0.2, rng.uniform(2.0, 2.3) if size != "large" else rng.uniform(2.6, 3.4)))
+    if layout == "corridor":
+        door_h = float(min(ceiling - 0.2, rng.uniform(2.0, 2.3)))
     for e in range(len(polygon)):
         p, q = np.array(polygon[e]), np.array(polygon[(e + 1) % len(polygon)])
         _wall_with_door(builder, p, q, ceiling, doors.get(e), door_h, wall_mat, door_mat, vestibule_floor,
@@ -442,7 +564,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScen
 
     # ---- columns in large halls: a grid, kept off the walls.
     obstacles: list[tuple] = []
-    if rng.random() < spec.columns:
+    if layout == "room" and rng.random() < spec.columns:
         column_mat = palette.draw(style_obj.wall_colors, style_obj.wall_textures)
         spacing = float(rng.uniform(4.0, 6.5))
         half = float(rng.uniform(0.2, 0.35))
@@ -459,17 +581,24 @@ def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScen
 
     # ---- furniture
     furniture_mats = [palette.draw(style_obj.furniture_colors, style_obj.furniture_textures) for _ in range(4)]
-    area = _union_area(floor_rects)
-    n_items = int(min(spec.max_furniture, rng.poisson(style_obj.furniture_density * area) + (1 if size != "small" else 0)))
-    placed = 0
-    for _ in range(n_items * 25):
-        if placed >= n_items:
-            break
-        if _place_furniture(builder, rng, size, floor_rects, obstacles, blocked, furniture_mats, ceiling):
-            placed += 1
+    if layout == "auditorium":
+        _auditorium_interior(builder, rng, (x0, y0, x1, y1), ceiling, furniture_mats, floor_mat, obstacles)
+    elif layout == "banquet":
+        _banquet_interior(builder, rng, palette, style_obj, (x0, y0, x1, y1), furniture_mats, obstacles, blocked)
+    else:
+        area = _union_area(floor_rects)
+        density = style_obj.furniture_density * (3.0 if layout == "utility" else 1.0)
+        n_items = int(min(spec.max_furniture, rng.poisson(density * area) + (1 if size != "small" or layout == "utility" else 0)))
+        placed = 0
+        for _ in range(n_items * 25):
+            if placed >= n_items:
+                break
+            if _place_furniture(builder, rng, size, floor_rects, obstacles, blocked, furniture_mats, ceiling,
+                                wall_items_only=layout in ("utility", "corridor")):
+                placed += 1
 
     # ---- lights: a grid of ceiling fixtures over the plan, at most ``max_lights``.
-    spacing = style_obj.light_spacing * (1.6 if size == "large" else 1.0)
+    spacing = style_obj.light_spacing * (1.6 if size == "large" and layout == "room" else 1.0)
     candidates = [(lx, ly) for lx in _grid(x0, x1, spacing) for ly in _grid(y0, y1, spacing)]
     candidates = [c for c in candidates if free_space_mask(np.array([c]), floor_rects, np.zeros((0, 4)), wall_margin=0.3)[0]]
     if not candidates:
@@ -481,7 +610,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScen
     light_rgb = np.asarray(style_obj.light_color, dtype=np.float64)
     lights, colors = [], []
     for lx, ly in chosen:
-        half = 0.15 if size != "large" else 0.3
+        half = 0.15 if size != "large" or layout == "corridor" else 0.3
         builder.box((lx - half, ly - half, ceiling - _FIXTURE_DEPTH), (lx + half, ly + half, ceiling), fixture_mat)
         lights.append((lx, ly, light_z))
         colors.append(light_rgb * rng.uniform(*style_obj.light_power) * rng.uniform(0.9, 1.1, 3).clip(0, 1.1))
@@ -508,6 +637,64 @@ def make_scene(seed: int, *, size: str = "medium", style="source") -> IndoorScen
         style=style_obj.name,
         seed=int(seed),
     )
+
+
+def _auditorium_interior(builder: _Builder, rng, plan, ceiling, mats, floor_mat, obstacles) -> None:
+    """A stage across the +y end and rows of seats on rising tiers facing it, between side aisles.
+
+    The stage and the whole tiered block are obstacles (cameras stand in the aisles and the
+    open floor before the stage, as on an auditorium's floor level).
+    """
+    x0, y0, x1, y1 = plan
+    stage_depth, stage_h = float(rng.uniform(2.5, 4.0)), float(rng.uniform(0.6, 1.0))
+    builder.box((x0, y1 - stage_depth, 0.0), (x1, y1, stage_h), mats[0])
+    obstacles.append((x0, y1 - stage_depth, x1, y1))
+    aisle = float(rng.uniform(1.2, 1.8))
+    front = y1 - stage_depth - float(rng.uniform(2.5, 4.0))  # open floor before the stage
+    row_depth, rise = float(rng.uniform(0.9, 1.05)), float(rng.uniform(0.12, 0.25))
+    n_rows = int(max(1, min(14, (front - (y0 + 1.2)) // row_depth)))
+    seat_mat, tier_mat = mats[1], floor_mat
+    sx0, sx1 = x0 + aisle, x1 - aisle
+    for r in range(n_rows):
+        ya, yb = front - (r + 1) * row_depth, front - r * row_depth
+        z = rise * r
+        if z > 0:
+            builder.box((sx0, ya, 0.0), (sx1, yb, z), tier_mat)
+        builder.box((sx0, ya + 0.25, z), (sx1, ya + 0.75, z + 0.45), seat_mat)  # seats
+        builder.box((sx0, ya + 0.15, z), (sx1, ya + 0.25, z + 0.95), seat_mat)  # backs (face +y)
+    obstacles.append((sx0, front - n_rows * row_depth, sx1, front))
+
+
+def _banquet_interior(builder: _Builder, rng, palette, style, plan, mats, obstacles, blocked) -> None:
+    """A wedding / banquet hall: a stage at +y, an aisle carpet down the middle, round tables
+    with chairs around them on a grid either side of the aisle."""
+    x0, y0, x1, y1 = plan
+    stage_depth = float(rng.uniform(2.5, 4.0))
+    builder.box((x0 + 1.0, y1 - stage_depth, 0.0), (x1 - 1.0, y1, float(rng.uniform(0.4, 0.8))), mats[0])
+    obstacles.append((x0 + 1.0, y1 - stage_depth, x1 - 1.0, y1))
+    aisle = float(rng.uniform(2.5, 4.0))
+    carpet = palette.draw(style.floor_colors, style.floor_textures)
+    builder.box((-aisle / 2 + 0.3, y0 + 0.5, 0.0), (aisle / 2 - 0.3, y1 - stage_depth, 0.01), carpet)
+    cloth, chair_mat = mats[1], mats[2]
+    radius = float(rng.uniform(0.75, 0.9))
+    spacing = float(rng.uniform(2.8, 3.4))
+    n_chairs = int(rng.integers(6, 9))
+    for side in (-1, 1):
+        inner, outer = aisle / 2 + 0.6 + radius + 0.5, (x1 - 0.8 - radius - 0.5)
+        if outer < inner:
+            continue
+        for cx in side * np.arange(inner, outer + 1e-9, spacing):
+            for cy in np.arange(y0 + 1.6 + radius, y1 - stage_depth - 1.5 - radius, spacing):
+                builder.cylinder((cx, cy), radius, 0.0, 0.76, cloth)
+                ring = radius + 0.35
+                for k in range(n_chairs):
+                    a = 2 * np.pi * k / n_chairs
+                    px, py = cx + ring * np.cos(a), cy + ring * np.sin(a)
+                    builder.box((px - 0.2, py - 0.2, 0.0), (px + 0.2, py + 0.2, 0.45), chair_mat)
+                    bx, by = cx + (ring + 0.18) * np.cos(a), cy + (ring + 0.18) * np.sin(a)
+                    builder.box((bx - 0.12, by - 0.12, 0.45), (bx + 0.12, by + 0.12, 0.95), chair_mat)
+                reach = ring + 0.35
+                obstacles.append((cx - reach, cy - reach, cx + reach, cy + reach))
 
 
 def _grid(lo: float, hi: float, spacing: float) -> np.ndarray:
@@ -560,10 +747,16 @@ def _overlaps(rect, others, gap: float) -> bool:
     return False
 
 
-def _place_furniture(builder: _Builder, rng, size, floor_rects, obstacles, blocked, mats, ceiling) -> bool:
-    """Try once to place a random item; on success add it and its footprint, return True."""
+def _place_furniture(builder: _Builder, rng, size, floor_rects, obstacles, blocked, mats, ceiling, *,
+                     wall_items_only: bool = False) -> bool:
+    """Try once to place a random item; on success add it and its footprint, return True.
+
+    ``wall_items_only``: cabinets and shelves only (utility rooms, corridors)."""
     scale = {"small": 0.75, "medium": 1.0, "large": 1.3}[size]
-    kind = rng.choice(["cabinet", "shelf", "table", "cylinder", "box"], p=[0.25, 0.15, 0.25, 0.15, 0.20])
+    if wall_items_only:
+        kind = rng.choice(["cabinet", "shelf"], p=[0.5, 0.5])
+    else:
+        kind = rng.choice(["cabinet", "shelf", "table", "cylinder", "box"], p=[0.25, 0.15, 0.25, 0.15, 0.20])
     mat = mats[rng.integers(len(mats))]
     rect_i = rng.integers(len(floor_rects))
     rx0, ry0, rx1, ry1 = floor_rects[rect_i]

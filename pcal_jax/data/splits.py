@@ -1,25 +1,27 @@
 """The embedded benchmark's splits: configs, presets, building and the on-disk cache.
 
-Five splits, each a :class:`Split` of panoramas grouped by scene:
+Five splits, each a :class:`Split` of panoramas grouped by room (scene):
 
-=============  =========================================  ==========================
-split          scenes                                      role (paper)
-=============  =========================================  ==========================
-source_train   source style, mostly medium (some small)   Matterport3D (pretraining)
-source_val     same distribution, other seeds             Matterport3D validation
-target         medium rooms, target style                  Stanford 2D-3D-S / OmniScenes
-large          large halls, target style                   their large scenes
-small          small rooms, target style                   their small scenes
-=============  =========================================  ==========================
+=============  ==============================================  ====================================
+split          rooms                                            role (paper)
+=============  ==============================================  ====================================
+source_train   Matterport3D's room types, a style per room, tripod  Matterport3D (pretraining)
+source_val     same distribution, other seeds                    Matterport3D validation
+target         both target domains' typical rooms                Stanford 2D-3D-S + OmniScenes
+large          hallways, auditoriums / wedding halls             their large scenes
+small          storage-like rooms / the non-wedding rooms        their small scenes
+=============  ==============================================  ====================================
 
-``large`` and ``small`` are drawn in the target style, like the paper's large/small scene
-subsets of the target data sets: the shift is size *on top of* the dataset shift.
+The target splits hold the rooms of every target domain of ``DataConfig.targets``
+(``pcal_jax.data.domains``: what each imitates of its real data set, and its capture rig);
+``Split.dataset_ids`` says which domain each panorama comes from, so reports can give each
+target and the aggregate (pooled over images, as the paper's aggregated tables are).
 
-Every scene and camera seed is derived from ``(config.seed, split, scene index)`` with
-``np.random.SeedSequence``, so splits never share a scene and a split does not change when
-another split's count changes. Images are quantised to uint8 at build time, as a camera
-delivers them (and as the official code reads JPEG/PNG files); ``Split.images`` holds
-``q / 255`` as float32.
+Every scene and camera seed is derived from ``(config.seed, split, room index, purpose)``
+with ``np.random.SeedSequence``, so splits never share a scene and a split does not change
+when another split's count changes. Images are quantised to uint8 at build time, as a camera
+delivers them (and as the official code reads JPEG/PNG files), then the rig's hidden pixels
+are painted (``domains.apply_capture_mask``); ``Split.images`` holds ``q / 255`` as float32.
 
 Cache: one ``save_arrays`` archive per split in ``<cache_dir>/<split>-<key>.npz``, key =
 ``config_hash`` of the config and ``DATA_VERSION``; written atomically, verified by its
@@ -29,24 +31,28 @@ checksum and metadata when loaded, rebuilt when missing, corrupt or stale.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import warnings
 from pathlib import Path
-from typing import Dict, Mapping, Tuple
+from typing import Dict, Mapping, NamedTuple, Tuple
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from pcal_jax import io
-from pcal_jax.data.render import render_panorama, sample_camera_positions
-from pcal_jax.data.scenes import make_scene
+from pcal_jax.data.domains import SOURCE_DOMAIN, TARGET_DOMAINS, TARGET_SPLITS, apply_capture_mask, place_cameras, yaw_rotation
+from pcal_jax.data.render import render_panorama
+from pcal_jax.data.scenes import STYLE_SAMPLERS, STYLES, make_scene
 
 __all__ = [
     "DATA_VERSION",
     "SPLIT_NAMES",
+    "TargetSpec",
     "DataConfig",
     "DATA_PRESETS",
     "Split",
+    "RoomPlan",
     "split_plan",
     "build_split",
     "load_split",
@@ -57,10 +63,38 @@ __all__ = [
 
 # Bump whenever scene generation, rendering or the cache layout changes: it is part of
 # the cache key, so old caches are never mistaken for current ones.
-DATA_VERSION = 1
+DATA_VERSION = 2
 
 SPLIT_NAMES = ("source_train", "source_val", "target", "large", "small")
 _SPLIT_CODES = {name: i for i, name in enumerate(SPLIT_NAMES)}  # stable seed-derivation codes
+
+
+@dataclasses.dataclass(frozen=True)
+class TargetSpec:
+    """How much of one target domain the target splits hold.
+
+    domain: a key of ``domains.TARGET_DOMAINS`` (``"stanford"``, ``"omniscenes"``).
+    scenes: rooms in the (target, large, small) splits (0 leaves the domain out of a split).
+    views: panoramas per room, an inclusive range drawn per room.
+    """
+
+    domain: str
+    scenes: Tuple[int, int, int]
+    views: Tuple[int, int]
+
+    def __post_init__(self):
+        if self.domain not in TARGET_DOMAINS:
+            raise ValueError(f"TargetSpec.domain must be one of {sorted(TARGET_DOMAINS)}, got {self.domain!r}")
+        for field, length in (("scenes", 3), ("views", 2)):
+            value = getattr(self, field)
+            if (not isinstance(value, tuple) or len(value) != length
+                    or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0 for v in value)):
+                raise ValueError(f"TargetSpec.{field} must be a tuple of {length} non-negative ints, got {value!r}")
+        if not 1 <= self.views[0] <= self.views[1]:
+            raise ValueError(f"TargetSpec.views must satisfy 1 <= low <= high, got {self.views}")
+
+
+_DEFAULT_TARGETS = (TargetSpec("stanford", (3, 2, 2), (5, 8)), TargetSpec("omniscenes", (2, 1, 2), (12, 16)))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,12 +104,11 @@ class DataConfig:
     Attributes:
       height, width: panorama size.
       seed: master seed.
-      source_train_scenes, source_val_scenes, target_scenes, large_scenes, small_scenes:
-        scenes per split.
-      views_per_scene: panoramas per source scene.
-      target_views_per_scene: panoramas per scene of target / large / small.
-      source_small_fraction: fraction of source scenes that are small rooms (rest medium).
-      source_style, target_style: scene styles (names in ``scenes.STYLES``).
+      source_train_scenes, source_val_scenes: rooms per source split.
+      views_per_scene: panoramas per source room.
+      (the source rooms' layouts and sizes are ``domains.SOURCE_DOMAIN``'s mix)
+      source_style: the source rooms' style: ``"varied"`` (one drawn per room) or a fixed name.
+      targets: the target domains and their sizes (:class:`TargetSpec` each, distinct domains).
       supersample: colour rays per pixel per axis (box filter against texture aliasing).
     """
 
@@ -84,14 +117,9 @@ class DataConfig:
     seed: int = 0
     source_train_scenes: int = 200
     source_val_scenes: int = 20
-    target_scenes: int = 6
-    large_scenes: int = 5
-    small_scenes: int = 5
     views_per_scene: int = 5
-    target_views_per_scene: int = 6
-    source_small_fraction: float = 0.1
-    source_style: str = "source"
-    target_style: str = "target"
+    source_style: str = "varied"
+    targets: Tuple[TargetSpec, ...] = _DEFAULT_TARGETS
     supersample: int = 2
 
     def __post_init__(self):
@@ -102,33 +130,42 @@ class DataConfig:
                     raise TypeError(f"DataConfig.{field.name} must be an int, got {value!r}")
         if self.height < 2 or self.width < 2 or self.width != 2 * self.height:
             raise ValueError(f"DataConfig needs an equirectangular size with width = 2 height, got {self.height}x{self.width}")
-        for name in ("source_train_scenes", "source_val_scenes", "target_scenes", "large_scenes", "small_scenes"):
+        for name in ("source_train_scenes", "source_val_scenes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"DataConfig.{name} must be >= 1, got {getattr(self, name)}")
-        if self.views_per_scene < 1 or self.target_views_per_scene < 1 or self.supersample < 1:
+        if self.views_per_scene < 1 or self.supersample < 1:
             raise ValueError("DataConfig views per scene and supersample must be >= 1")
-        if not 0.0 <= self.source_small_fraction <= 1.0:
-            raise ValueError(f"DataConfig.source_small_fraction must be in [0, 1], got {self.source_small_fraction}")
+        if self.source_style not in STYLES and self.source_style not in STYLE_SAMPLERS:
+            raise ValueError(f"DataConfig.source_style must be one of {sorted(STYLES) + list(STYLE_SAMPLERS)}, "
+                             f"got {self.source_style!r}")
+        if (not isinstance(self.targets, tuple) or not self.targets
+                or not all(isinstance(t, TargetSpec) for t in self.targets)):
+            raise ValueError(f"DataConfig.targets must be a non-empty tuple of TargetSpec, got {self.targets!r}")
+        domains = [t.domain for t in self.targets]
+        if len(set(domains)) != len(domains):
+            raise ValueError(f"DataConfig.targets names a domain twice: {domains}")
+        for i, split in enumerate(TARGET_SPLITS):
+            if sum(t.scenes[i] for t in self.targets) < 1:
+                raise ValueError(f"DataConfig.targets give the {split} split no room")
 
-    def scenes(self, split: str) -> int:
-        """Number of scenes in ``split``."""
-        return getattr(self, f"{_check_split(split)}_scenes")
-
-    def views(self, split: str) -> int:
-        """Panoramas per scene in ``split``."""
-        return self.views_per_scene if _check_split(split).startswith("source") else self.target_views_per_scene
+    @property
+    def dataset_names(self) -> Tuple[str, ...]:
+        """The target domains' names, in ``targets`` order (``Split.dataset_ids`` index them)."""
+        return tuple(t.domain for t in self.targets)
 
 
 DATA_PRESETS: Mapping[str, DataConfig] = {
     # Builds in seconds: tests and quick checks.
-    "smoke": DataConfig(height=32, width=64, source_train_scenes=6, source_val_scenes=2, target_scenes=2,
-                        large_scenes=2, small_scenes=2, views_per_scene=3, target_views_per_scene=3),
-    # The sweep's default: ≈ 1000 source panoramas, 100 validation, ≈ 30–36 per target split.
+    "smoke": DataConfig(height=32, width=64, source_train_scenes=6, source_val_scenes=2, views_per_scene=3,
+                        targets=(TargetSpec("stanford", (1, 1, 1), (2, 3)), TargetSpec("omniscenes", (1, 1, 1), (3, 4)))),
+    # The sweep's default: 1000 source panoramas, 100 validation; per target split ≈ 27-48
+    # panoramas, OmniScenes' share near the paper's (domains.py).
     "default": DataConfig(),
     # Paper resolution (256 × 512), more of everything. One colour ray per pixel: at this
     # resolution textures are not aliased much, and it renders ≈ 4× faster.
-    "paper": DataConfig(height=256, width=512, source_train_scenes=400, source_val_scenes=50, target_scenes=10,
-                        large_scenes=8, small_scenes=8, views_per_scene=5, target_views_per_scene=8, supersample=1),
+    "paper": DataConfig(height=256, width=512, source_train_scenes=400, source_val_scenes=50,
+                        targets=(TargetSpec("stanford", (6, 4, 4), (5, 12)), TargetSpec("omniscenes", (4, 2, 4), (20, 30))),
+                        supersample=1),
 }
 
 
@@ -148,6 +185,9 @@ class Split:
       depths: (N, H, W) float32 range in metres, 0 = invalid.
       scene_ids: (N,) int32; panoramas of one scene share an id (protocols adapt per scene).
       positions: (N, 3) float32 camera centres in their scene's world frame.
+      dataset_ids: (N,) int32 index into ``dataset_names``: which data set (target domain) a
+        panorama belongs to; all zeros by default (one data set).
+      dataset_names: the data sets' names (default ``("all",)``).
     """
 
     name: str
@@ -155,9 +195,22 @@ class Split:
     depths: np.ndarray
     scene_ids: np.ndarray
     positions: np.ndarray
+    dataset_ids: np.ndarray = None
+    dataset_names: Tuple[str, ...] = ("all",)
 
     def __post_init__(self):
         n = len(self.images)
+        if self.dataset_ids is None:
+            object.__setattr__(self, "dataset_ids", np.zeros(n, dtype=np.int32))
+        ids = self.dataset_ids
+        if not isinstance(ids, np.ndarray) or ids.shape != (n,) or ids.dtype != np.int32:
+            raise ValueError(f"Split.dataset_ids must be an int32 array of shape ({n},), got "
+                             f"{getattr(ids, 'dtype', type(ids).__name__)} {getattr(ids, 'shape', '')}")
+        if not isinstance(self.dataset_names, tuple) or not self.dataset_names:
+            raise ValueError(f"Split.dataset_names must be a non-empty tuple of names, got {self.dataset_names!r}")
+        if n and (ids.min() < 0 or ids.max() >= len(self.dataset_names)):
+            raise ValueError(f"Split.dataset_ids must index dataset_names {self.dataset_names}, got values "
+                             f"{ids.min()}..{ids.max()}")
         if self.images.ndim != 4 or self.images.shape[-1] != 3:
             raise ValueError(f"Split.images must be (N, H, W, 3), got {self.images.shape}")
         if self.depths.shape != self.images.shape[:3]:
@@ -181,7 +234,8 @@ class Split:
         """The panoramas at ``indices`` (array of ints or a boolean mask), in that order."""
         indices = np.asarray(indices)
         return self.replace(images=self.images[indices], depths=self.depths[indices],
-                            scene_ids=self.scene_ids[indices], positions=self.positions[indices])
+                            scene_ids=self.scene_ids[indices], positions=self.positions[indices],
+                            dataset_ids=self.dataset_ids[indices])
 
     def scenes(self) -> np.ndarray:
         """Distinct scene ids in order of first appearance."""
@@ -194,54 +248,90 @@ class Split:
 
 
 def _derived_seed(config: DataConfig, split: str, index: int, purpose: int) -> int:
-    """A 32-bit seed for (split, scene index, purpose 0 = scene / 1 = cameras / 2 = size)."""
+    """A 32-bit seed for (split, room index, purpose 0 = scene / 1 = cameras / 2 = size / 3 = views / 4 = masks)."""
     state = np.random.SeedSequence([config.seed, _SPLIT_CODES[split], index, purpose]).generate_state(1)
     return int(state[0])
 
 
-def split_plan(config: DataConfig, split: str) -> list[Tuple[int, str, str]]:
-    """``[(scene_seed, size, style), ...]`` of the scenes of ``split``, in order."""
+class RoomPlan(NamedTuple):
+    """One room of a split: what ``make_scene`` and the rig need to build and film it."""
+
+    seed: int
+    size: str
+    style: str
+    layout: str
+    domain: str  # "matterport" for the source splits, else a key of TARGET_DOMAINS
+    dataset_id: int  # index into DataConfig.dataset_names (0 for the source splits)
+    views: int
+    index: int  # the room index the seeds were derived from
+
+
+_DOMAIN_STRIDE = 10_000  # room index = domain position · this + room number (never collide)
+
+
+def split_plan(config: DataConfig, split: str) -> list[RoomPlan]:
+    """The rooms of ``split``, in order (target splits: each domain's rooms in ``targets`` order)."""
     _check_split(split)
     plan = []
-    for i in range(config.scenes(split)):
-        seed = _derived_seed(config, split, i, 0)
-        if split.startswith("source"):
-            size_rng = np.random.default_rng(_derived_seed(config, split, i, 2))
-            size = "small" if size_rng.random() < config.source_small_fraction else "medium"
-            plan.append((seed, size, config.source_style))
-        elif split == "target":
-            plan.append((seed, "medium", config.target_style))
-        else:
-            plan.append((seed, split, config.target_style))  # "large" / "small"
+    if split.startswith("source"):
+        count = config.source_train_scenes if split == "source_train" else config.source_val_scenes
+        for i in range(count):
+            layout, size = SOURCE_DOMAIN.draw_layout("source", np.random.default_rng(_derived_seed(config, split, i, 2)))
+            plan.append(RoomPlan(_derived_seed(config, split, i, 0), size, config.source_style, layout,
+                                 SOURCE_DOMAIN.name, 0, config.views_per_scene, i))
+        return plan
+    column = TARGET_SPLITS.index(split)
+    for d, spec in enumerate(config.targets):
+        domain = TARGET_DOMAINS[spec.domain]
+        for i in range(spec.scenes[column]):
+            index = d * _DOMAIN_STRIDE + i
+            rng = np.random.default_rng(_derived_seed(config, split, index, 2))
+            layout, size = domain.draw_layout(split, rng)
+            views = int(np.random.default_rng(_derived_seed(config, split, index, 3)).integers(spec.views[0], spec.views[1] + 1))
+            plan.append(RoomPlan(_derived_seed(config, split, index, 0), size, domain.style, layout, spec.domain, d,
+                                 views, index))
     return plan
+
+
+def _rig(domain: str):
+    return SOURCE_DOMAIN.rig if domain == SOURCE_DOMAIN.name else TARGET_DOMAINS[domain].rig
+
+
+def _dataset_names(config: DataConfig, split: str) -> Tuple[str, ...]:
+    return (SOURCE_DOMAIN.name,) if split.startswith("source") else config.dataset_names
 
 
 def build_split(config: DataConfig, split: str, *, progress: bool = True) -> Split:
     """Render ``split`` from scratch (no cache) -> :class:`Split`; deterministic given the config."""
     plan = split_plan(config, split)
-    views = config.views(split)
-    n = len(plan) * views
+    n = sum(room.views for room in plan)
     h, w = config.height, config.width
     images = np.zeros((n, h, w, 3), dtype=np.uint8)
     depths = np.zeros((n, h, w), dtype=np.float32)
     scene_ids = np.zeros(n, dtype=np.int32)
+    dataset_ids = np.zeros(n, dtype=np.int32)
     positions = np.zeros((n, 3), dtype=np.float32)
     bar = tqdm(total=n, desc=f"rendering {split} ({h}x{w})", unit="pano", disable=not progress, leave=False)
     k = 0
-    for i, (seed, size, style) in enumerate(plan):
-        scene = make_scene(seed, size=size, style=style)
-        cams = sample_camera_positions(scene, views, seed=_derived_seed(config, split, i, 1))
-        for position in cams:
-            rgb, depth = render_panorama(scene, position, height=h, width=w, supersample=config.supersample)
-            images[k] = _quantise(rgb)
+    for i, room in enumerate(plan):
+        scene = make_scene(room.seed, size=room.size, style=room.style, layout=room.layout)
+        rig = _rig(room.domain)
+        cams, yaws = place_cameras(scene, rig, room.views, seed=_derived_seed(config, split, room.index, 1))
+        mask_rng = np.random.default_rng(_derived_seed(config, split, room.index, 4))
+        for position, yaw in zip(cams, yaws):
+            rgb, depth = render_panorama(scene, position, height=h, width=w, rotation=yaw_rotation(yaw),
+                                         supersample=config.supersample)
+            images[k] = apply_capture_mask(_quantise(rgb), rig.mask, mask_rng)
             depths[k] = depth
             scene_ids[k] = i
+            dataset_ids[k] = room.dataset_id
             positions[k] = position
             k += 1
             bar.update(1)
     bar.close()
     return Split(name=split, images=images.astype(np.float32) / np.float32(255.0), depths=depths,
-                 scene_ids=scene_ids, positions=positions)
+                 scene_ids=scene_ids, positions=positions, dataset_ids=dataset_ids,
+                 dataset_names=_dataset_names(config, split))
 
 
 def _quantise(rgb: np.ndarray) -> np.ndarray:
@@ -271,7 +361,8 @@ def split_cache_path(config: DataConfig, split: str, *, cache_dir=None) -> Path:
 
 
 def _metadata(config: DataConfig, split: str) -> dict:
-    return {"config": dataclasses.asdict(config), "version": DATA_VERSION, "split": split}
+    # As JSON gives it back (tuples become lists), so a loaded file's metadata compares equal.
+    return json.loads(json.dumps({"config": dataclasses.asdict(config), "version": DATA_VERSION, "split": split}))
 
 
 def load_split(config: DataConfig, split: str, *, cache_dir=None, progress: bool = True) -> Tuple[Split, bool]:
@@ -305,16 +396,18 @@ def _to_arrays(split: Split) -> dict:
         "depths": split.depths,
         "scene_ids": split.scene_ids,
         "positions": split.positions,
+        "dataset_ids": split.dataset_ids,
     }
 
 
 def _from_arrays(name: str, arrays: Mapping[str, np.ndarray], config: DataConfig) -> Split:
     images = arrays["images"]
-    n = config.scenes(name) * config.views(name)
+    n = sum(room.views for room in split_plan(config, name))
     if images.dtype != np.uint8 or images.shape != (n, config.height, config.width, 3):
         raise io.CorruptFileError(f"cached {name} images have {images.dtype} {images.shape}, expected uint8 {(n, config.height, config.width, 3)}")
     return Split(name=name, images=images.astype(np.float32) / np.float32(255.0), depths=arrays["depths"],
-                 scene_ids=arrays["scene_ids"], positions=arrays["positions"])
+                 scene_ids=arrays["scene_ids"], positions=arrays["positions"], dataset_ids=arrays["dataset_ids"],
+                 dataset_names=_dataset_names(config, name))
 
 
 def load_splits(config: DataConfig | str = "default", *, cache_dir=None, progress: bool = True,

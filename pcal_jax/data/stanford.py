@@ -59,9 +59,12 @@ def stanford_rotation(euler) -> np.ndarray:
     """The official rotation (3, 3) of a ``final_camera_rotation`` (Euler 'xyz', radians).
 
     ``diag(−1, −1, 1) · inv(r[:, [2, 0, 1]])`` with ``r = Rotation.from_euler('xyz', euler)``;
-    official camera-frame points are ``R (x − t)``.
+    official camera-frame points are ``R (x − t)``. Checked: ``euler`` three finite numbers.
     """
-    r = Rotation.from_euler("xyz", np.asarray(euler, dtype=np.float64)).as_matrix()
+    angles = np.asarray(euler, dtype=np.float64)
+    if angles.shape != (3,) or not np.isfinite(angles).all():
+        raise ValueError(f"stanford_rotation: euler must be 3 finite angles (radians), got {euler!r}")
+    r = Rotation.from_euler("xyz", angles).as_matrix()
     reordered = r[:, [2, 0, 1]]
     # A cyclic column permutation of a rotation is a rotation: its inverse is its transpose.
     return _FLIP @ reordered.T
@@ -104,12 +107,16 @@ def cloud_path(stanford_root: Path, area: str, room_type: str, room_no: str) -> 
     return Path(stanford_root) / "pcd" / area / f"{room_type}_{room_no}.txt"
 
 
+def _check_area(area: Optional[str]) -> None:
+    if area is not None and (not isinstance(area, str) or not _AREA_PATTERN.match(area)):
+        raise ValueError(f"Stanford area must be a folder name like 'area_3', got {area!r}")
+
+
 def _area_folders(pano: Path, area: Optional[str]) -> List[Path]:
+    _check_area(area)
     if not pano.is_dir():
         raise FileNotFoundError(f"missing folder {pano} (Stanford panoramas, pano/area_N/*.png)")
     if area is not None:
-        if not _AREA_PATTERN.match(area):
-            raise ValueError(f"Stanford area must be a folder name like 'area_3', got {area!r}")
         folder = pano / area
         if not folder.is_dir():
             raise FileNotFoundError(f"missing folder {folder} (Stanford area {area!r})")
@@ -161,5 +168,6 @@ def load_stanford(root: str | os.PathLike, *, height: int, width: int, area: Opt
                   **kwargs) -> Dict[str, Split]:
     """Stanford 2D-3D-S (every area, or one ``area`` folder) as ``{"target", "large", "small"}``
     splits; ``kwargs`` as ``pcal_jax.data.real.load_real_dataset``, which calls this."""
+    _check_area(area)  # before any file is read, as load_frames checks the other arguments
     return load_frames("stanford", root, functools.partial(list_stanford_frames, area=area), height=height,
                        width=width, **kwargs)

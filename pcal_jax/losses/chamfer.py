@@ -10,13 +10,12 @@ Options live in one frozen ``ChamferNormalOptions``; the result is a ``ChamferNo
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 
-from pcal_jax import pointcloud, sphere, warp
+from pcal_jax import pointcloud, sphere, validate, warp
 from pcal_jax.knn import dot3, knn
 from pcal_jax.losses.common import Array, check_depth, check_mask, masked_mean
 
@@ -44,15 +43,14 @@ class ChamferNormalOptions:
     scale_invariant: bool = False
 
     def __post_init__(self):
+        """Types and ranges of every field (``validate``): InvalidValue naming the field and value."""
         for name in ("num_points", "num_neighbors", "chunk"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"ChamferNormalOptions.{name} must be a positive integer, got {value!r}")
-        value = self.max_sq_dist
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or math.isnan(value) or value <= 0:
-            raise ValueError(f"ChamferNormalOptions.max_sq_dist must be a positive number (m²), got {value!r}")
-        if not isinstance(self.scale_invariant, bool):
-            raise TypeError(f"ChamferNormalOptions.scale_invariant must be True or False, got {self.scale_invariant!r}")
+            validate.number(f"ChamferNormalOptions.{name}", getattr(self, name), integer=True, positive=True)
+        # PCA needs 3 points to define a plane (pointcloud.estimate_normals).
+        validate.number("ChamferNormalOptions.num_neighbors", self.num_neighbors, integer=True, low=3)
+        # inf keeps every pair (no outlier cut).
+        validate.number("ChamferNormalOptions.max_sq_dist", self.max_sq_dist, positive=True, finite=False)
+        validate.flag("ChamferNormalOptions.scale_invariant", self.scale_invariant)
 
 
 class ChamferNormal(NamedTuple):

@@ -1,0 +1,287 @@
+"""The benchmark's domains: what each imitates of a real data set, and how it is captured.
+
+A *domain* is a family of scenes (layouts, sizes, style) seen through a capture *rig*
+(camera heights, where the frames of a room are taken, which way the camera faces, what the
+camera itself hides). The source domain plays Matterport3D; the two target domains play the
+paper's two real targets. Every property below is argued from the real data set, never
+from the results it gives (issue 17):
+
+=================  ===========================================  ===========================================
+property           ``stanford`` (Stanford 2D-3D-S)               ``omniscenes`` (OmniScenes, turtlebot split)
+=================  ===========================================  ===========================================
+buildings          offices, conference rooms (fixed "target"     hotel rooms, a traditional Korean room,
+                   style: cool greys, tiles, carpets)            wedding halls ("hotel" style: cream walls,
+                                                                 wood, patterned carpets, warm light)
+large split        hallways and auditoriums (the paper's         wedding halls (the official loader's
+                   room types hallway / auditorium)              ``room_type`` filter "wedding")
+small split        storage rooms, pantries, copy rooms (utility  the rooms that are not wedding halls (the
+                   layout: walls lined with shelves); WC stalls  official ``room_type == "small"`` branch
+                   are not modelled                              keeps every non-wedding image)
+camera             Matterport camera on a tripod, ≈ 1.35–1.65 m  Ricoh-class 360° camera on a turtlebot,
+                   (assumed chest height; not measured)          ≈ 0.7–0.9 m, one height per room (judged
+                                                                 from the horizon of the repository's robot
+                                                                 sample: it crosses armchair backs, above a
+                                                                 TV stand)
+frames per room    5–20 independent tripod stations              tens of frames along the robot's path
+                   (issue 17)                                    (video frames; consecutive ones 0.3–0.6 m
+                                                                 apart)
+facing             any yaw (gravity-aligned)                     along the robot's heading
+missing pixels     black polar caps in the image: ≈ 11–15° at    the robot's body at the nadir: a dark cap
+                   the top, 6–10° at the bottom, wavy edges      of ≈ 12° in the image
+                   (measured on a 2D-3D-S panorama reproduced
+                   in the PICCOLO repository's
+                   docs/assets/cameras.png: 6.2–8.4 % of rows
+                   at the top, 3.5–5.4 % at the bottom)
+=================  ===========================================  ===========================================
+
+In both real sets the ground truth is the scan's point cloud projected into the panorama
+(the official code), so it is present where the image is black or shows the robot: here the
+depth map is rendered without the caps, and only the image is masked.
+
+The share of images is what the paper's aggregated tables weigh the two sets by: there,
+aggregated MAE = 0.62 · OmniScenes + 0.38 · Stanford (0.58 on the large scenes, 0.75 on the
+small ones; solved from tables B.6/B.18/B.30 and their kin). The default sizes keep
+OmniScenes near that share.
+
+The source domain (``SOURCE_DOMAIN``): the room types of Matterport3D's region labels (mostly
+medium rooms; bathrooms and closets, utility rooms, hallways, lobbies), a style drawn per
+scene (``scenes.sample_style``: its ~90 buildings in every taste), tripod heights, any yaw,
+full sphere (Matterport3D's skyboxes cover it). Auditoriums, banquet halls, black polar caps,
+a robot's height, body and trajectory exist only in the targets.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Mapping, Optional, Tuple
+
+import numpy as np
+
+from pcal_jax.data.render import sample_camera_positions
+from pcal_jax.data.scenes import IndoorScene, free_space_mask
+
+__all__ = [
+    "Rig",
+    "Domain",
+    "TARGET_DOMAINS",
+    "SOURCE_DOMAIN",
+    "TARGET_SPLITS",
+    "yaw_rotation",
+    "place_cameras",
+    "sample_trajectory",
+    "capture_mask",
+    "apply_capture_mask",
+]
+
+TARGET_SPLITS = ("target", "large", "small")
+
+
+@dataclasses.dataclass(frozen=True)
+class Rig:
+    """How a domain's frames are captured.
+
+    height: camera height range (m); ``per_room_height`` draws one height per room (a robot's
+      fixed mount) instead of one per frame (a tripod set up anew at every station).
+    path: ``"stations"`` (independent positions in the free space) or ``"trajectory"``
+      (consecutive frames ``step`` metres apart along a path, facing along it).
+    mask: ``None``, ``"polar_caps"`` (Stanford 2D-3D-S' missing top and bottom) or
+      ``"robot_nadir"`` (the robot's body under the camera).
+    """
+
+    name: str
+    height: Tuple[float, float]
+    per_room_height: bool = False
+    path: str = "stations"
+    step: Tuple[float, float] = (0.3, 0.6)
+    mask: Optional[str] = None
+
+    def __post_init__(self):
+        if not 0 < self.height[0] <= self.height[1]:
+            raise ValueError(f"Rig.height must satisfy 0 < low <= high, got {self.height}")
+        if self.path not in ("stations", "trajectory"):
+            raise ValueError(f"Rig.path must be 'stations' or 'trajectory', got {self.path!r}")
+        if self.mask not in (None, "polar_caps", "robot_nadir"):
+            raise ValueError(f"Rig.mask must be None, 'polar_caps' or 'robot_nadir', got {self.mask!r}")
+
+
+TRIPOD = Rig("tripod", height=(1.35, 1.65))
+STANFORD_TRIPOD = Rig("stanford_tripod", height=(1.35, 1.65), mask="polar_caps")
+TURTLEBOT = Rig("turtlebot", height=(0.7, 0.9), per_room_height=True, path="trajectory", mask="robot_nadir")
+
+
+@dataclasses.dataclass(frozen=True)
+class Domain:
+    """A family of scenes and its rig. ``layouts[split]``: ``((layout, size, weight), ...)``."""
+
+    name: str
+    style: str
+    rig: Rig
+    layouts: Mapping[str, Tuple[Tuple[str, str, float], ...]]
+
+    def draw_layout(self, split: str, rng: np.random.Generator) -> Tuple[str, str]:
+        """``(layout, size)`` of one room of ``split``."""
+        options = self.layouts[split]
+        weights = np.asarray([w for _, _, w in options], dtype=np.float64)
+        layout, size, _ = options[int(rng.choice(len(options), p=weights / weights.sum()))]
+        return layout, size
+
+
+TARGET_DOMAINS: Mapping[str, Domain] = {
+    "stanford": Domain(
+        "stanford", style="target", rig=STANFORD_TRIPOD,
+        layouts={
+            # Offices and conference rooms, with the odd hallway / storage room as in the set.
+            "target": (("room", "medium", 0.75), ("corridor", "large", 0.15), ("utility", "small", 0.10)),
+            "large": (("corridor", "large", 0.6), ("auditorium", "large", 0.4)),
+            "small": (("utility", "small", 1.0),),
+        },
+    ),
+    "omniscenes": Domain(
+        "omniscenes", style="hotel", rig=TURTLEBOT,
+        layouts={
+            "target": (("room", "medium", 0.8), ("banquet", "large", 0.2)),
+            "large": (("banquet", "large", 1.0),),
+            "small": (("room", "medium", 1.0),),
+        },
+    ),
+}
+
+# Matterport3D's region labels include bedrooms, living and dining rooms, kitchens, offices and
+# meeting rooms (medium rooms), bathrooms, toilets and closets (small), utility rooms,
+# hallways and lobbies / family rooms (large): its homes are large houses. What it does not
+# have is the targets' capture rigs and their auditoriums and banquet halls.
+SOURCE_DOMAIN = Domain("matterport", style="varied", rig=TRIPOD,
+                       layouts={"source": (("room", "medium", 0.62), ("room", "small", 0.12), ("utility", "small", 0.06),
+                                           ("corridor", "large", 0.10), ("room", "large", 0.10))})
+
+
+# --------------------------------------------------------------------------- cameras
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    """(3, 3) float64 rotation about z by ``yaw`` (rad): a camera orientation for ``render_panorama``.
+
+    The camera's centre column (ray +y) then looks along ``(−sin yaw, cos yaw, 0)``.
+    """
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def place_cameras(scene: IndoorScene, rig: Rig, num: int, *, seed: int) -> Tuple[np.ndarray, np.ndarray]:
+    """``(positions (num, 3), yaws (num,))`` of a room's frames under ``rig``.
+
+    Stations: independent positions (``render.sample_camera_positions``' rule) at a height
+    drawn per frame (or per room) and a uniform yaw. Trajectory: ``sample_trajectory``, the
+    camera facing along the path.
+    """
+    rng = np.random.default_rng(seed)
+    top = scene.ceiling - 0.4
+    if rig.per_room_height:
+        heights = np.full(num, min(rng.uniform(*rig.height), top))
+    else:
+        heights = np.minimum(rng.uniform(*rig.height, size=num), top)
+    if rig.path == "stations":
+        # A hallway is narrower than a hall's 1 m wall margin: keep the margin within its width.
+        rects = scene.floor_rects
+        narrow = float(np.min(rects[:, 2:] - rects[:, :2]))
+        margin = min({"small": 0.3, "medium": 0.4, "large": 1.0}.get(scene.size, 0.4), 0.3 * narrow)
+        xy = sample_camera_positions(scene, num, seed=int(rng.integers(2**31)), wall_margin=margin)[:, :2]
+        yaws = rng.uniform(-np.pi, np.pi, size=num)
+    else:
+        xy, headings = sample_trajectory(scene, num, seed=int(rng.integers(2**31)), step=rig.step)
+        yaws = headings - np.pi / 2  # the centre column looks along the heading
+    return np.concatenate([xy, heights[:, None]], axis=1), yaws
+
+
+def sample_trajectory(scene: IndoorScene, num: int, *, seed: int, step: Tuple[float, float] = (0.3, 0.6),
+                      wall_margin: float = 0.35, obstacle_margin: float = 0.3) -> Tuple[np.ndarray, np.ndarray]:
+    """A robot's path through the free space: ``(xy (num, 2), headings (num,))``.
+
+    Starts at a free point, moves ``step`` metres per frame (uniform in the range) along its
+    heading, which drifts smoothly (±15° per frame); where the next point (or the segment to
+    it) leaves the free space it turns by a random angle instead, as a robot avoiding a wall.
+    Heading = angle of the direction of travel from +x.
+    """
+    if isinstance(num, bool) or not isinstance(num, (int, np.integer)) or num < 1:
+        raise ValueError(f"sample_trajectory num must be a positive integer, got {num!r}")
+    rng = np.random.default_rng(seed)
+
+    def free(points):
+        return free_space_mask(np.atleast_2d(points), scene.floor_rects, scene.obstacles,
+                               wall_margin=wall_margin, obstacle_margin=obstacle_margin)
+
+    rects = scene.floor_rects
+    lo, hi = rects[:, :2].min(axis=0), rects[:, 2:].max(axis=0)
+    start = None
+    for _ in range(200):
+        candidates = rng.uniform(lo, hi, size=(256, 2))
+        ok = free(candidates)
+        if ok.any():
+            start = candidates[np.flatnonzero(ok)[0]]
+            break
+    if start is None:
+        raise ValueError(f"no free space for a trajectory in scene (seed {scene.seed}, {scene.size})")
+    xy, headings = [start], [float(rng.uniform(-np.pi, np.pi))]
+    heading = headings[0]
+    while len(xy) < num:
+        for attempt in range(60):
+            turn = rng.normal(0.0, np.radians(15.0)) if attempt == 0 else rng.uniform(-np.pi, np.pi)
+            candidate_heading = heading + turn
+            d = float(rng.uniform(*step))
+            direction = np.array([np.cos(candidate_heading), np.sin(candidate_heading)])
+            along = xy[-1] + np.linspace(0.2, 1.0, 5)[:, None] * d * direction
+            if free(along).all():
+                heading = candidate_heading
+                xy.append(along[-1])
+                headings.append(heading)
+                break
+        else:  # boxed in: stay and turn round (a robot rotating in place)
+            heading += np.pi
+            xy.append(xy[-1].copy())
+            headings.append(heading)
+    return np.asarray(xy, dtype=np.float64), np.asarray(headings, dtype=np.float64)
+
+
+# --------------------------------------------------------------------------- image masks
+
+
+def capture_mask(kind: Optional[str], height: int, width: int, rng: np.random.Generator) -> np.ndarray:
+    """(H, W) bool: the pixels a rig does not see (True = masked), for one frame.
+
+    ``polar_caps``: colatitude below 13° ± 2° at the top and within 8° ± 1.7° of the nadir,
+    the edges waving with longitude (random phases). ``robot_nadir``: within 12° ± 1° of the
+    nadir. ``None``: nothing.
+    """
+    mask = np.zeros((height, width), dtype=bool)
+    if kind is None:
+        return mask
+    lon = ((np.arange(width) + 0.5) / width - 0.5) * 2 * np.pi
+    colat = (np.arange(height) + 0.5) / height * 180.0  # degrees from the zenith
+    if kind == "polar_caps":
+        top = 13.0 + 2.0 * np.sin(3 * lon + rng.uniform(0, 2 * np.pi))
+        bottom = 8.0 + 1.7 * np.sin(2 * lon + rng.uniform(0, 2 * np.pi))
+        mask |= colat[:, None] < top[None, :]
+        mask |= colat[:, None] > 180.0 - bottom[None, :]
+    elif kind == "robot_nadir":
+        bottom = 12.0 + 1.0 * np.sin(lon + rng.uniform(0, 2 * np.pi))
+        mask |= colat[:, None] > 180.0 - bottom[None, :]
+    else:
+        raise ValueError(f"unknown capture mask {kind!r}; expected None, 'polar_caps' or 'robot_nadir'")
+    return mask
+
+
+def apply_capture_mask(image: np.ndarray, kind: Optional[str], rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) uint8 image with the rig's hidden pixels painted: black for the polar caps,
+    the robot's dark body (grey 20–40 with a little noise) at the nadir. Depth is untouched
+    (the real ground truth comes from the scan, which has those surfaces)."""
+    if kind is None:
+        return image
+    h, w = image.shape[:2]
+    mask = capture_mask(kind, h, w, rng)
+    out = image.copy()
+    if kind == "polar_caps":
+        out[mask] = 0
+    else:
+        body = rng.uniform(20, 40, size=3) + rng.normal(0, 4, size=(int(mask.sum()), 3))
+        out[mask] = np.clip(np.round(body), 0, 255).astype(np.uint8)
+    return out

@@ -1,0 +1,117 @@
+"""Target domains and rigs: every layout is a closed room its rig can film, a robot faces the
+way it drives, the masks cover the angles the real sets miss, and source styles vary."""
+
+import numpy as np
+import pytest
+
+from pcal_jax.data import make_scene, render_panorama
+from pcal_jax.data.domains import (
+    SOURCE_DOMAIN,
+    TARGET_DOMAINS,
+    TURTLEBOT,
+    Rig,
+    capture_mask,
+    place_cameras,
+    sample_trajectory,
+    yaw_rotation,
+)
+from pcal_jax.data.render import camera_rays, cast_rays
+from pcal_jax.data.scenes import LAYOUTS, free_space_mask, sample_style
+
+H, W = 16, 32
+
+
+def _layouts():
+    return [(layout, size) for layout, sizes in LAYOUTS.items() if layout != "room" for size in sizes]
+
+
+@pytest.mark.parametrize("layout,size", _layouts())
+def test_layouts_are_closed_and_filmable_by_both_rigs(layout, size):
+    scene = make_scene(7, size=size, style="target", layout=layout)
+    rays = camera_rays(H, W).reshape(-1, 3)
+    for rig in (TARGET_DOMAINS["stanford"].rig, TURTLEBOT):
+        cams, yaws = place_cameras(scene, rig, 4, seed=3)
+        assert cams.shape == (4, 3) and yaws.shape == (4,)
+        assert np.all(free_space_mask(cams[:, :2], scene.floor_rects, scene.obstacles, obstacle_margin=0.05))
+        for cam in cams:
+            tri, t = cast_rays(scene.mesh, np.broadcast_to(cam, rays.shape), rays)
+            assert np.all(tri >= 0), f"a ray escaped the {layout}"
+            facing = np.einsum("ij,ij->i", scene.mesh.face_normals[tri], rays)
+            assert np.mean(facing >= 0) == 0, f"{layout}: camera inside a solid"
+
+
+def test_layout_shapes_match_their_names():
+    corridor = make_scene(2, size="large", layout="corridor")
+    sides = corridor.floor_rects[0, 2:] - corridor.floor_rects[0, :2]
+    assert 1.6 <= sides.min() <= 3.0 + 1e-9 and sides.max() >= 12.0
+    for layout in ("auditorium", "banquet"):
+        hall = make_scene(2, size="large", layout=layout)
+        assert hall.floor_area() >= 12.0 * 12.0 - 1e-6 and hall.ceiling >= 4.5
+        # Seats or tables stand in the hall: most of its floor is not free.
+        grid = np.stack(np.meshgrid(np.linspace(-8, 8, 33), np.linspace(-8, 8, 33)), -1).reshape(-1, 2)
+        inside = free_space_mask(grid, hall.floor_rects, np.zeros((0, 4)))
+        free = free_space_mask(grid, hall.floor_rects, hall.obstacles)
+        assert free.sum() < 0.8 * inside.sum()
+    with pytest.raises(ValueError, match="comes in size"):
+        make_scene(0, size="small", layout="corridor")
+    with pytest.raises(ValueError, match="unknown scene layout"):
+        make_scene(0, layout="castle")
+
+
+def test_a_robot_faces_along_its_path():
+    scene = make_scene(5, size="medium", style="hotel")
+    xy, headings = sample_trajectory(scene, 12, seed=1, step=(0.3, 0.6))
+    steps = np.linalg.norm(np.diff(xy, axis=0), axis=1)
+    moved = steps > 1e-9
+    assert np.all((steps[moved] >= 0.3 - 1e-9) & (steps[moved] <= 0.6 + 1e-9))
+    assert np.all(free_space_mask(xy, scene.floor_rects, scene.obstacles, wall_margin=0.3, obstacle_margin=0.25))
+    travel = np.arctan2(np.diff(xy[:, 1]), np.diff(xy[:, 0]))
+    np.testing.assert_allclose(np.cos(travel[moved] - headings[1:][moved]), 1.0, atol=1e-9)
+    # The rendered panorama's centre column looks where the robot goes: its depth equals a
+    # ray cast along the heading from the same point.
+    cams, yaws = place_cameras(scene, TURTLEBOT, 6, seed=2)
+    k = 3
+    _, depth = render_panorama(scene, cams[k], height=H, width=W, rotation=yaw_rotation(yaws[k]))
+    heading = yaws[k] + np.pi / 2
+    # Pixel centres straddle the centre column: columns W/2 - 1 and W/2 look ±π/W off the heading.
+    for column, offset in ((W // 2 - 1, -np.pi / W), (W // 2, np.pi / W)):
+        v = ((H // 2 + 0.5) / H - 0.5) * np.pi  # the row just below the horizon
+        a = heading - offset  # moving right in the image turns clockwise seen from above
+        direction = np.array([np.cos(v) * np.cos(a), np.cos(v) * np.sin(a), -np.sin(v)])
+        tri, t = cast_rays(scene.mesh, cams[k][None], direction[None])
+        assert tri[0] >= 0
+        np.testing.assert_allclose(depth[H // 2, column], t[0], rtol=1e-4)
+
+
+def test_capture_masks_cover_the_angles_of_the_real_sets():
+    rng = np.random.default_rng(0)
+    h, w = 360, 720  # half a degree per row
+    colat = (np.arange(h) + 0.5) / h * 180.0
+    caps = capture_mask("polar_caps", h, w, rng)
+    top = np.array([colat[caps[:, x] & (colat < 90)].max(initial=0) for x in range(w)])
+    bottom = np.array([180 - colat[caps[:, x] & (colat > 90)].min(initial=180) for x in range(w)])
+    assert 10.5 <= top.min() and top.max() <= 15.0 and top.max() - top.min() > 3.0  # 13° ± 2°, wavy
+    assert 5.8 <= bottom.min() and bottom.max() <= 9.7 and bottom.max() - bottom.min() > 2.5  # 8° ± 1.7°
+    nadir = capture_mask("robot_nadir", h, w, rng)
+    assert not nadir[: h // 2].any()
+    extent = np.array([180 - colat[nadir[:, x]].min() for x in range(w)])
+    assert 10.5 <= extent.min() and extent.max() <= 13.0
+    assert not capture_mask(None, h, w, rng).any()
+    with pytest.raises(ValueError, match="unknown capture mask"):
+        capture_mask("fisheye", h, w, rng)
+    with pytest.raises(ValueError, match="Rig.path"):
+        Rig("x", height=(1.0, 1.2), path="teleport")
+
+
+def test_sampled_styles_are_deterministic_and_differ():
+    a, b = sample_style(np.random.default_rng(4)), sample_style(np.random.default_rng(4))
+    assert a == b
+    styles = [sample_style(np.random.default_rng(i)) for i in range(30)]
+    walls = np.array([np.mean(s.wall_colors, axis=0) for s in styles])
+    assert np.linalg.norm(walls.std(axis=0)) > 0.08
+    lights = np.array([s.light_color for s in styles])
+    assert lights[:, 2].min() < 0.75 < 0.95 < lights[:, 2].max()  # warm and cool light
+    # A "varied" source room draws its own style: two seeds, two looks.
+    one, two = make_scene(1, style="varied"), make_scene(2, style="varied")
+    assert not np.allclose(one.materials.color_a[0], two.materials.color_a[0])
+    assert SOURCE_DOMAIN.style == "varied"
