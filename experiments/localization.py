@@ -33,13 +33,15 @@ from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import jax
+import matplotlib
 import numpy as np
+from matplotlib.figure import Figure
 from tqdm import tqdm
 
 from experiments import REPO_ROOT, enable_compilation_cache
 from experiments.configs import get_config
 from experiments.pretrain import ensure_source_checkpoint
-from experiments.report import read_cells
+from experiments.report import read_cells, save_figure
 from pcal_jax.checkpoint import load_checkpoint
 from pcal_jax import adapt, io, sphere
 from pcal_jax.config import override
@@ -337,12 +339,8 @@ def markdown(records: Sequence[dict], preset: LocalizationPreset) -> str:
 
 def figure(records: Sequence[dict], room: Room, examples: Dict[str, list], path: Path) -> Path:
     """A few queries of the first room: reference, query with its inlier matches, top-down poses."""
-    import matplotlib  # lazy: plotting only when a figure is written
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt  # lazy: plotting only when a figure is written
-
-    fig = plt.figure(figsize=(13, 7))
+    # matplotlib's object API: no pyplot, so no backend is chosen for the user's session.
+    fig = Figure(figsize=(13, 7))
     ax = fig.add_subplot(2, 2, 1)
     ax.imshow(room.image)
     ax.set_title(f"reference (room {room.seed})")
@@ -359,7 +357,7 @@ def figure(records: Sequence[dict], room: Room, examples: Dict[str, list], path:
     ax.axis("off")
     ax = fig.add_subplot(1, 2, 2)
     ax.plot(0, 0, "k*", ms=14, label="reference")
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = matplotlib.rcParams["axes.prop_cycle"].by_key()["color"]
     for i, record in enumerate(r for r in records if r["room"] == room.seed):
         for q in record["queries"]:
             if "est_t" in q:
@@ -375,9 +373,7 @@ def figure(records: Sequence[dict], room: Room, examples: Dict[str, list], path:
     ax.set_title("top-down: true vs estimated query positions")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 # --------------------------------------------------------------------------- driver

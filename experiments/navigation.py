@@ -34,8 +34,8 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import jax.numpy as jnp
-import matplotlib
 import numpy as np
+from matplotlib.figure import Figure
 from tqdm import tqdm
 
 from experiments import REPO_ROOT, enable_compilation_cache, report
@@ -49,9 +49,6 @@ from pcal_jax.data.floorplan import make_floorplan
 from pcal_jax.methods import METHODS, get_method
 from pcal_jax.model import make_model
 from pcal_jax.tasks import mapping
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
 
 __all__ = ["NavConfig", "PRESETS", "get_config", "plan_units", "run", "main", "PAPER_NAMES"]
 
@@ -374,7 +371,9 @@ def write_figure(out: Path, units: Sequence[str], config: NavConfig) -> Optional
                                                  if f"plan{s}/{n}" in units)]
     if not plans:
         return None
-    fig, axes = plt.subplots(len(plans), len(names), figsize=(2.6 * len(names), 1.9 * len(plans)), squeeze=False)
+    # matplotlib's object API: no pyplot, so no backend is chosen for the user's session.
+    fig = Figure(figsize=(2.6 * len(names), 1.9 * len(plans)))
+    axes = fig.subplots(len(plans), len(names), squeeze=False)
     for row, seed in enumerate(plans):
         for col, name in enumerate(names):
             ax = axes[row, col]
@@ -394,9 +393,7 @@ def write_figure(out: Path, units: Sequence[str], config: NavConfig) -> Optional
                 ax.set_title("GT depth" if name == REFERENCE else PAPER_NAMES[name], fontsize=9)
     fig.tight_layout()
     path = out / "maps.png"
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return report.save_figure(fig, path)
 
 
 # --------------------------------------------------------------------------------------

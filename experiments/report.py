@@ -363,11 +363,12 @@ def summary(records: Sequence[Mapping]) -> str:
     return "\n".join(lines)
 
 
-def _save_figure(fig: Figure, path: Path) -> Path:
+def save_figure(fig: Figure, path: Path, *, dpi: int = 110) -> Path:
+    """Write ``fig`` as a PNG at ``path`` atomically (a killed run never leaves half a file)."""
     # Figures are made with matplotlib's object API (no pyplot): no backend to choose, nothing
     # global to close, and importing this module leaves a notebook's backend alone.
     buffer = _io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=110, bbox_inches="tight")
+    fig.savefig(buffer, format="png", dpi=dpi, bbox_inches="tight")
     return io.atomic_write_bytes(path, buffer.getvalue())
 
 
@@ -388,7 +389,7 @@ def mae_figure(records: Sequence[Mapping], path: Path) -> Path:
     ax.set_ylabel("MAE (m)")
     ax.set_title("MAE per setting (embedded benchmark)")
     ax.legend(fontsize=6, ncol=2)
-    return _save_figure(fig, path)
+    return save_figure(fig, path)
 
 
 def qualitative_figures(out: Path) -> List[Path]:
@@ -429,7 +430,7 @@ def qualitative_figures(out: Path) -> List[Path]:
             ax.set_title(title, fontsize=8)
             ax.axis("off")
         fig.suptitle(name.replace("_", " ", 1))
-        written.append(_save_figure(fig, out / f"qualitative_{name}.png"))
+        written.append(save_figure(fig, out / f"qualitative_{name}.png"))
     return written
 
 
