@@ -57,8 +57,36 @@ def test_smoke_preset_end_to_end(smoke_run):
     assert "ΔMAE vs no adaptation [95 % CI]" in tables and "settings as measured" in tables
     for r in records:
         assert r["scene_mae"] and all(v >= 0 for v in r["scene_mae"].values())
+        # Each target data set on its own; the cell's metrics pool their images.
+        parts = r["per_dataset"]
+        assert set(parts) == {"stanford", "omniscenes"}
+        assert sum(p["num_images"] for p in parts.values()) == r["num_images"]
+        pooled = sum(p["MAE"] * p["num_images"] for p in parts.values()) / r["num_images"]
+        np.testing.assert_allclose(pooled, r["MAE"], rtol=1e-9)
+        assert sorted(room for p in parts.values() for room in p["rooms"]) == sorted(r["scene_mae"])
+    for name in ("stanford", "omniscenes"):
+        assert f"## {name} · online · dataset_shift" in tables
+    assert tables.count("mean Kendall τ") == 3  # aggregated, then each target
     for png in [out / "mae_per_shift.png", out / "qualitative_online_gamma.png"]:
         assert png.read_bytes()[:8] == PNG, png
+
+
+def test_gap_anatomy_reads_the_sweeps_cells(smoke_run, capsys):
+    from experiments import diagnose
+
+    rows = diagnose.main(["--preset", "smoke", "--gap-anatomy", str(smoke_run), "--no-progress"])["gap_anatomy"]
+    records = {r["cell"]: r for r in _lines(smoke_run / "cells.jsonl")}
+    assert {(r["shift"], r["dataset"]) for r in rows} == {
+        (s, d) for s in get_config("smoke").shifts for d in ("aggregated", "stanford", "omniscenes")}
+    for row in rows:
+        cell = records[f"online/{row['shift']}/no_adaptation/seed0"]
+        # The no-adaptation MAE it splits is the sweep's own, pooled and per data set.
+        expected = cell["MAE"] if row["dataset"] == "aggregated" else cell["per_dataset"][row["dataset"]]["MAE"]
+        np.testing.assert_allclose(row["MAE"], expected, rtol=1e-5)
+        bn = records[f"online/{row['shift']}/bn_stats/seed0"]
+        bn_mae = bn["MAE"] if row["dataset"] == "aggregated" else bn["per_dataset"][row["dataset"]]["MAE"]
+        np.testing.assert_allclose(row["appearance"] * row["gap"], row["MAE"] - bn_mae, rtol=1e-6, atol=1e-9)
+    assert "| shift | data set |" in capsys.readouterr().out
 
 
 def test_rerun_skips_finished_cells(smoke_run, capsys):
