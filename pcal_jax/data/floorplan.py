@@ -24,23 +24,23 @@ from typing import List, NamedTuple, Tuple
 import numpy as np
 
 from pcal_jax.data.scenes import (
-    _FIXTURE_DEPTH,
-    _LIGHT_DROP,
+    FIXTURE_DEPTH,
+    LIGHT_DROP,
     STYLES,
     WALL,
     IndoorScene,
     SceneStyle,
-    _Builder,
-    _grid,
-    _Palette,
-    _place_furniture,
-    _union_area,
-    _wall_with_door,
+    SceneBuilder,
+    grid_centres,
+    Palette,
+    place_furniture,
+    union_area,
+    wall_with_door,
 )
 
-__all__ = ["Floorplan", "make_floorplan", "LAYOUTS"]
+__all__ = ["Floorplan", "make_floorplan", "ROOM_GRIDS"]
 
-LAYOUTS = ((2, 2), (3, 2))  # rooms along x × along y
+ROOM_GRIDS = ((2, 2), (3, 2))  # rooms along x × along y
 _DOOR_WIDTH = (0.85, 1.1)
 _DOOR_HEIGHT = (2.0, 2.2)
 
@@ -103,7 +103,7 @@ def make_floorplan(seed: int, *, style="target", layout: Tuple[int, int] | None 
     Args:
       seed: any non-negative integer.
       style: ``"source"``, ``"target"`` or a ``SceneStyle`` (palettes, clutter, light).
-      layout: rooms ``(along x, along y)``, one of :data:`LAYOUTS`; None draws one.
+      layout: rooms ``(along x, along y)``, one of :data:`ROOM_GRIDS`; None draws one.
 
     Returns:
       A :class:`Floorplan`. Rooms are 2.6–5.5 m a side, the ceiling 2.5–2.9 m.
@@ -118,12 +118,12 @@ def make_floorplan(seed: int, *, style="target", layout: Tuple[int, int] | None 
         raise ValueError(f"make_floorplan style must be one of {sorted(STYLES)} or a SceneStyle, got {style!r}")
     rng = _rng(int(seed), style_obj.name)
     if layout is None:
-        layout = LAYOUTS[int(rng.integers(len(LAYOUTS)))]
-    if tuple(layout) not in LAYOUTS:
-        raise ValueError(f"make_floorplan layout must be one of {LAYOUTS}, got {layout!r}")
+        layout = ROOM_GRIDS[int(rng.integers(len(ROOM_GRIDS)))]
+    if tuple(layout) not in ROOM_GRIDS:
+        raise ValueError(f"make_floorplan layout must be one of {ROOM_GRIDS}, got {layout!r}")
     nx, ny = layout
-    builder = _Builder()
-    palette = _Palette(style_obj, rng, builder)
+    builder = SceneBuilder()
+    palette = Palette(style_obj, rng, builder)
 
     width = float(rng.uniform(3.4, 4.6) * nx)
     depth = float(rng.uniform(3.4, 4.6) * ny)
@@ -146,7 +146,7 @@ def make_floorplan(seed: int, *, style="target", layout: Tuple[int, int] | None 
         builder.box((r[0], r[1], -WALL), (r[2], r[3], 0.0), palette.draw(style_obj.floor_colors, style_obj.floor_textures))
     corners = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]  # CCW: slabs stand outside each edge
     for e in range(4):
-        _wall_with_door(builder, np.array(corners[e]), np.array(corners[(e + 1) % 4]), ceiling, None, 0.0,
+        wall_with_door(builder, np.array(corners[e]), np.array(corners[(e + 1) % 4]), ceiling, None, 0.0,
                         wall_mat, wall_mat, wall_mat, 0.0, [])
 
     door_h = float(rng.uniform(*_DOOR_HEIGHT))
@@ -184,23 +184,23 @@ def make_floorplan(seed: int, *, style="target", layout: Tuple[int, int] | None 
     obstacles: list[tuple] = []
     furniture_mats = [palette.draw(style_obj.furniture_colors, style_obj.furniture_textures) for _ in range(5)]
     for r in rooms:
-        area = _union_area(r[None])
+        area = union_area(r[None])
         n_items = int(min(6, rng.poisson(style_obj.furniture_density * area) + 1))
         placed = 0
         for _ in range(n_items * 25):
             if placed >= n_items:
                 break
-            if _place_furniture(builder, rng, "medium", r[None], obstacles, blocked, furniture_mats, ceiling):
+            if place_furniture(builder, rng, "medium", r[None], obstacles, blocked, furniture_mats, ceiling):
                 placed += 1
 
     fixture_mat = builder.material(0, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), 1.0, 0.0, 0, emissive=True)
     light_rgb = np.asarray(style_obj.light_color, dtype=np.float64)
     lights, colors = [], []
     for r in rooms:  # one to two ceiling fixtures per room
-        for lx in _grid(r[0], r[2], style_obj.light_spacing):
-            for ly in _grid(r[1], r[3], style_obj.light_spacing * 1.5):
-                builder.box((lx - 0.15, ly - 0.15, ceiling - _FIXTURE_DEPTH), (lx + 0.15, ly + 0.15, ceiling), fixture_mat)
-                lights.append((lx, ly, ceiling - _LIGHT_DROP))
+        for lx in grid_centres(r[0], r[2], style_obj.light_spacing):
+            for ly in grid_centres(r[1], r[3], style_obj.light_spacing * 1.5):
+                builder.box((lx - 0.15, ly - 0.15, ceiling - FIXTURE_DEPTH), (lx + 0.15, ly + 0.15, ceiling), fixture_mat)
+                lights.append((lx, ly, ceiling - LIGHT_DROP))
                 colors.append(light_rgb * rng.uniform(*style_obj.light_power) * rng.uniform(0.9, 1.1, 3).clip(0, 1.1))
     # A floor point sees the lights of its own room: share power as scenes.py does for ~2 lights.
     colors = np.asarray(colors) * (min(1.0, 2.0 / max(1, len(colors) / len(rooms))) ** 0.5)
@@ -225,7 +225,7 @@ def make_floorplan(seed: int, *, style="target", layout: Tuple[int, int] | None 
     return Floorplan(scene, rooms, doors, np.asarray(door_rooms, dtype=np.int64).reshape(-1, 2))
 
 
-def _interior_wall(builder: _Builder, along_y: bool, c: float, lo: float, hi: float, gap, ceiling: float,
+def _interior_wall(builder: SceneBuilder, along_y: bool, c: float, lo: float, hi: float, gap, ceiling: float,
                    door_h: float, wall_mat: int, floor_mat: int) -> None:
     """A slab of thickness WALL centred on x = c (``along_y``) or y = c, spanning [lo, hi] along
     the wall, with an optional doorway ``gap = (start, end)``: a lintel above ``door_h`` and a

@@ -43,6 +43,16 @@ __all__ = [
     "LAYOUTS",
     "HOTEL_STYLE",
     "sample_style",
+    # Building blocks for other scene generators (``pcal_jax.data.floorplan``'s multi-room floors).
+    "SceneBuilder",
+    "Palette",
+    "wall_with_door",
+    "place_furniture",
+    "grid_centres",
+    "union_area",
+    "WALL",
+    "FIXTURE_DEPTH",
+    "LIGHT_DROP",
     "Materials",
     "IndoorScene",
     "make_scene",
@@ -54,8 +64,8 @@ TEXTURE_KINDS = ("solid", "stripes", "checks", "noise", "grain")
 SIZES = ("small", "medium", "large")
 
 WALL = 0.1  # wall / floor / ceiling slab thickness (m)
-_FIXTURE_DEPTH = 0.04  # emissive ceiling fixtures hang this far below the ceiling
-_LIGHT_DROP = 0.3  # point lights sit this far below the ceiling (below their fixture)
+FIXTURE_DEPTH = 0.04  # emissive ceiling fixtures hang this far below the ceiling
+LIGHT_DROP = 0.3  # point lights sit this far below the ceiling (below their fixture)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -286,13 +296,13 @@ class IndoorScene:
 
     def floor_area(self) -> float:
         """Area (m²) of the floor plan (union of ``floor_rects``; they overlap for L plans)."""
-        return float(_union_area(self.floor_rects))
+        return float(union_area(self.floor_rects))
 
 
 # --------------------------------------------------------------------------- building
 
 
-class _Builder:
+class SceneBuilder:
     """Accumulates solids (vertices, faces) with a material id each, and the material table."""
 
     def __init__(self):
@@ -357,7 +367,7 @@ def _turn_rects(rects: np.ndarray, quarter_turns: int) -> np.ndarray:
     return np.concatenate([np.minimum(a, b), np.maximum(a, b)], axis=1)
 
 
-def _union_area(rects: np.ndarray) -> float:
+def union_area(rects: np.ndarray) -> float:
     """Exact area of a union of axis-aligned rectangles (coordinate compression)."""
     if len(rects) == 0:
         return 0.0
@@ -399,10 +409,10 @@ def _srgb_mix(a, b, t):
     return tuple(float(np.clip((1 - t) * x + t * y, 0.0, 1.0)) for x, y in zip(a, b))
 
 
-class _Palette:
+class Palette:
     """Draws materials for one scene from a style."""
 
-    def __init__(self, style: SceneStyle, rng: np.random.Generator, builder: _Builder):
+    def __init__(self, style: SceneStyle, rng: np.random.Generator, builder: SceneBuilder):
         self.style, self.rng, self.builder = style, rng, builder
 
     def draw(self, colors, texture_weights, *, jitter: float = 0.04) -> int:
@@ -497,8 +507,8 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
     rng = _scene_rng(int(seed), size, style_name, layout)
     style_obj = _resolve_style(style, rng)
     spec = _SIZE_SPECS[size] if layout == "room" else _LAYOUT_SPECS[layout]
-    builder = _Builder()
-    palette = _Palette(style_obj, rng, builder)
+    builder = SceneBuilder()
+    palette = Palette(style_obj, rng, builder)
 
     # ---- plan: a W × D rectangle centred at the origin, optionally minus its (+x, +y) corner.
     if layout == "corridor":  # width across, length along y
@@ -559,7 +569,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
         door_h = float(min(ceiling - 0.2, rng.uniform(2.0, 2.3)))
     for e in range(len(polygon)):
         p, q = np.array(polygon[e]), np.array(polygon[(e + 1) % len(polygon)])
-        _wall_with_door(builder, p, q, ceiling, doors.get(e), door_h, wall_mat, door_mat, vestibule_floor,
+        wall_with_door(builder, p, q, ceiling, doors.get(e), door_h, wall_mat, door_mat, vestibule_floor,
                         rng.uniform(1.0, 2.0), blocked)
 
     # ---- columns in large halls: a grid, kept off the walls.
@@ -569,8 +579,8 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
         spacing = float(rng.uniform(4.0, 6.5))
         half = float(rng.uniform(0.2, 0.35))
         round_columns = rng.random() < 0.4
-        for cx in _grid(x0, x1, spacing):
-            for cy in _grid(y0, y1, spacing):
+        for cx in grid_centres(x0, x1, spacing):
+            for cy in grid_centres(y0, y1, spacing):
                 if not free_space_mask(np.array([[cx, cy]]), floor_rects, np.zeros((0, 4)), wall_margin=1.5)[0]:
                     continue
                 if round_columns:
@@ -586,32 +596,32 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
     elif layout == "banquet":
         _banquet_interior(builder, rng, palette, style_obj, (x0, y0, x1, y1), furniture_mats, obstacles, blocked)
     else:
-        area = _union_area(floor_rects)
+        area = union_area(floor_rects)
         density = style_obj.furniture_density * (3.0 if layout == "utility" else 1.0)
         n_items = int(min(spec.max_furniture, rng.poisson(density * area) + (1 if size != "small" or layout == "utility" else 0)))
         placed = 0
         for _ in range(n_items * 25):
             if placed >= n_items:
                 break
-            if _place_furniture(builder, rng, size, floor_rects, obstacles, blocked, furniture_mats, ceiling,
+            if place_furniture(builder, rng, size, floor_rects, obstacles, blocked, furniture_mats, ceiling,
                                 wall_items_only=layout in ("utility", "corridor")):
                 placed += 1
 
     # ---- lights: a grid of ceiling fixtures over the plan, at most ``max_lights``.
     spacing = style_obj.light_spacing * (1.6 if size == "large" and layout == "room" else 1.0)
-    candidates = [(lx, ly) for lx in _grid(x0, x1, spacing) for ly in _grid(y0, y1, spacing)]
+    candidates = [(lx, ly) for lx in grid_centres(x0, x1, spacing) for ly in grid_centres(y0, y1, spacing)]
     candidates = [c for c in candidates if free_space_mask(np.array([c]), floor_rects, np.zeros((0, 4)), wall_margin=0.3)[0]]
     if not candidates:
         candidates = [(0.5 * (floor_rects[0, 0] + floor_rects[0, 2]), 0.5 * (floor_rects[0, 1] + floor_rects[0, 3]))]
     order = rng.permutation(len(candidates))[: spec.max_lights]
     chosen = [candidates[i] for i in sorted(order)]
     fixture_mat = builder.material(0, (1.0, 1.0, 1.0), (1.0, 1.0, 1.0), 1.0, 0.0, 0, emissive=True)
-    light_z = ceiling - _LIGHT_DROP
+    light_z = ceiling - LIGHT_DROP
     light_rgb = np.asarray(style_obj.light_color, dtype=np.float64)
     lights, colors = [], []
     for lx, ly in chosen:
         half = 0.15 if size != "large" or layout == "corridor" else 0.3
-        builder.box((lx - half, ly - half, ceiling - _FIXTURE_DEPTH), (lx + half, ly + half, ceiling), fixture_mat)
+        builder.box((lx - half, ly - half, ceiling - FIXTURE_DEPTH), (lx + half, ly + half, ceiling), fixture_mat)
         lights.append((lx, ly, light_z))
         colors.append(light_rgb * rng.uniform(*style_obj.light_power) * rng.uniform(0.9, 1.1, 3).clip(0, 1.1))
     # With many lights the sum would over-expose: share the power among them roughly as
@@ -639,7 +649,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
     )
 
 
-def _auditorium_interior(builder: _Builder, rng, plan, ceiling, mats, floor_mat, obstacles) -> None:
+def _auditorium_interior(builder: SceneBuilder, rng, plan, ceiling, mats, floor_mat, obstacles) -> None:
     """A stage across the +y end and rows of seats on rising tiers facing it, between side aisles.
 
     The stage and the whole tiered block are obstacles (cameras stand in the aisles and the
@@ -665,7 +675,7 @@ def _auditorium_interior(builder: _Builder, rng, plan, ceiling, mats, floor_mat,
     obstacles.append((sx0, front - n_rows * row_depth, sx1, front))
 
 
-def _banquet_interior(builder: _Builder, rng, palette, style, plan, mats, obstacles, blocked) -> None:
+def _banquet_interior(builder: SceneBuilder, rng, palette, style, plan, mats, obstacles, blocked) -> None:
     """A wedding / banquet hall: a stage at +y, an aisle carpet down the middle, round tables
     with chairs around them on a grid either side of the aisle."""
     x0, y0, x1, y1 = plan
@@ -697,13 +707,13 @@ def _banquet_interior(builder: _Builder, rng, palette, style, plan, mats, obstac
                 obstacles.append((cx - reach, cy - reach, cx + reach, cy + reach))
 
 
-def _grid(lo: float, hi: float, spacing: float) -> np.ndarray:
+def grid_centres(lo: float, hi: float, spacing: float) -> np.ndarray:
     """Evenly spaced centres across [lo, hi], about ``spacing`` apart, half a step from the ends."""
     n = max(1, int(round((hi - lo) / spacing)))
     return lo + (np.arange(n) + 0.5) * (hi - lo) / n
 
 
-def _wall_with_door(builder: _Builder, p, q, ceiling, door, door_h, wall_mat, door_mat, vestibule_floor,
+def wall_with_door(builder: SceneBuilder, p, q, ceiling, door, door_h, wall_mat, door_mat, vestibule_floor,
                     vestibule_depth, blocked) -> None:
     """One wall slab along the CCW edge p -> q (interior on the left), with an optional doorway.
 
@@ -747,7 +757,7 @@ def _overlaps(rect, others, gap: float) -> bool:
     return False
 
 
-def _place_furniture(builder: _Builder, rng, size, floor_rects, obstacles, blocked, mats, ceiling, *,
+def place_furniture(builder: SceneBuilder, rng, size, floor_rects, obstacles, blocked, mats, ceiling, *,
                      wall_items_only: bool = False) -> bool:
     """Try once to place a random item; on success add it and its footprint, return True.
 
