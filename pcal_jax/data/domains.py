@@ -22,9 +22,9 @@ camera             Matterport camera on a tripod, ≈ 1.35–1.65 m  Ricoh-class
                                                                  from the horizon of the repository's robot
                                                                  sample: it crosses armchair backs, above a
                                                                  TV stand)
-frames per room    5–20 independent tripod stations              tens of frames along the robot's path
-                   (issue 17)                                    (video frames; consecutive ones 0.3–0.6 m
-                                                                 apart)
+frames per room    5–20 independent tripod stations in the real  tens of frames along the robot's path
+                   set (issue 17); 5–8 in the default preset     (video frames; consecutive ones 0.3–0.6 m
+                                                                 apart); 12–16 in the default preset
 facing             any yaw (gravity-aligned)                     along the robot's heading
 missing pixels     black polar caps in the image: ≈ 11–15° at    the robot's body at the nadir: a dark cap
                    the top, 6–10° at the bottom, wavy edges      of ≈ 12° in the image
