@@ -48,7 +48,7 @@ from pcal_jax import adapt, metrics, views
 from pcal_jax.methods import METHODS
 from pcal_jax.protocols import method_batch
 
-__all__ = ["main", "trace_variant", "scale_gap", "view_bias", "gap_anatomy", "gap_anatomy_markdown"]
+__all__ = ["main", "trace_variant", "source_predictions", "scale_oracle", "scale_gap", "view_bias", "gap_anatomy", "gap_anatomy_markdown"]
 
 
 def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, depths: np.ndarray, *,
@@ -89,27 +89,36 @@ def trace_variant(runner, method_name: str, adapt_config, images: np.ndarray, de
     return trace
 
 
-def scale_gap(runner, split) -> Dict[str, float]:
-    """The source network's MAE on ``split`` as it is and with a per-image scale oracle.
+def source_predictions(runner, images: np.ndarray) -> np.ndarray:
+    """The source network's depth (N, H, W) for ``images`` (N, H, W, 3)."""
+    source = sweep.source_state(runner)
+    preds = [np.asarray(runner.predict(source, images[start:start + 16]))  # compiled once per batch shape
+             for start in range(0, len(images), 16)]
+    return np.concatenate(preds)
+
+
+def scale_oracle(pred: np.ndarray, depths: np.ndarray) -> Dict[str, float]:
+    """MAE of predictions (N, H, W) against ``depths`` as they are and with a per-image scale oracle.
 
     Returns ``{"MAE", "MAE_scaled", "median_ratio"}``: the oracle multiplies each prediction
     by the median over valid pixels of gt / prediction; ``median_ratio`` is the median of
     those factors over the images (> 1: the network under-estimates depth).
     """
-    source = sweep.source_state(runner)
-    preds, ratios = [], []
-    for start in range(0, len(split.images), 16):  # runner.predict: compiled once per batch shape
-        preds.append(np.asarray(runner.predict(source, split.images[start:start + 16])))
-    pred = np.concatenate(preds)
-    scaled = np.empty_like(pred)
-    for i, (p, g) in enumerate(zip(pred, split.depths)):
+    scaled, ratios = np.empty_like(pred), []
+    for i, (p, g) in enumerate(zip(pred, depths)):
         ok = (g > 0) & (p > 0)
         ratio = float(np.median(g[ok] / p[ok])) if ok.any() else 1.0
         ratios.append(ratio)
         scaled[i] = p * ratio
-    mae = metrics.aggregate(metrics.batch_depth_metrics(pred, split.depths))["MAE"]
-    mae_scaled = metrics.aggregate(metrics.batch_depth_metrics(scaled, split.depths))["MAE"]
+    mae = metrics.aggregate(metrics.batch_depth_metrics(pred, depths))["MAE"]
+    mae_scaled = metrics.aggregate(metrics.batch_depth_metrics(scaled, depths))["MAE"]
     return {"MAE": mae, "MAE_scaled": mae_scaled, "median_ratio": float(np.median(ratios))}
+
+
+def scale_gap(runner, split) -> Dict[str, float]:
+    """The source network's MAE on ``split`` as it is and with a per-image scale oracle
+    (``scale_oracle`` of ``source_predictions``)."""
+    return scale_oracle(source_predictions(runner, split.images), split.depths)
 
 
 def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
@@ -131,10 +140,11 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
         if none is None or bn is None:
             continue
         split = runner.shifted(shift, seed)
+        pred = source_predictions(runner, split.images)  # once per shift; each data set is a slice of it
         names = list(none.get("per_dataset") or {})
         for name in ["aggregated"] + names:
-            subset = split if name == "aggregated" else split.subset(split.dataset_ids == split.dataset_names.index(name))
-            oracle = scale_gap(runner, subset)
+            keep = slice(None) if name == "aggregated" else split.dataset_ids == split.dataset_names.index(name)
+            oracle = scale_oracle(pred[keep], split.depths[keep])
             bn_mae = bn["MAE"] if name == "aggregated" else bn["per_dataset"][name]["MAE"]
             gap = oracle["MAE"] - in_domain
             share = (lambda x: x / gap) if gap > 0 else (lambda x: float("nan"))

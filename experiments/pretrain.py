@@ -459,7 +459,7 @@ def checkpoint_metadata(config: TrainConfig) -> Dict[str, Any]:
     data_config = DATA_PRESETS[config.data]
     return {
         "preset_model": config.model,
-        "data_config": json.loads(json.dumps(dataclasses.asdict(data_config))),  # as the file gives it back
+        "data_config": io.as_json(dataclasses.asdict(data_config)),  # as the file gives it back
         "data_config_hash": io.config_hash({"config": dataclasses.asdict(data_config), "version": DATA_VERSION}),
         "train_config": dataclasses.asdict(config),
         "train_config_hash": _train_config_hash(config),

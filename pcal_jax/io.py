@@ -85,6 +85,12 @@ def _json_default(obj: Any) -> Any:
     raise TypeError(f"cannot serialise {type(obj).__name__} to JSON")
 
 
+def as_json(obj: Any) -> Any:
+    """``obj`` as JSON gives it back (tuples become lists, NumPy scalars numbers): what a
+    record or metadata read from a file compares equal to."""
+    return json.loads(json.dumps(obj, default=_json_default))
+
+
 def append_line(path: str | os.PathLike, line: str) -> None:
     """Append one complete line to a log-structured file (e.g. JSONL) and fsync it.
 

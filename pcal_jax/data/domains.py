@@ -57,6 +57,7 @@ from typing import Mapping, Optional, Tuple
 
 import numpy as np
 
+from pcal_jax import validate
 from pcal_jax.data.render import sample_camera_positions
 from pcal_jax.data.scenes import IndoorScene, free_space_mask
 
@@ -202,8 +203,7 @@ def sample_trajectory(scene: IndoorScene, num: int, *, seed: int, step: Tuple[fl
     it) leaves the free space it turns by a random angle instead, as a robot avoiding a wall.
     Heading = angle of the direction of travel from +x.
     """
-    if isinstance(num, bool) or not isinstance(num, (int, np.integer)) or num < 1:
-        raise ValueError(f"sample_trajectory num must be a positive integer, got {num!r}")
+    validate.number("sample_trajectory: num", num, integer=True, positive=True)
     rng = np.random.default_rng(seed)
 
     def free(points):

@@ -31,7 +31,6 @@ checksum and metadata when loaded, rebuilt when missing, corrupt or stale.
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import warnings
 from pathlib import Path
@@ -40,7 +39,7 @@ from typing import Dict, Mapping, NamedTuple, Tuple
 import numpy as np
 from tqdm.auto import tqdm
 
-from pcal_jax import io
+from pcal_jax import io, validate
 from pcal_jax.data.domains import SOURCE_DOMAIN, TARGET_DOMAINS, TARGET_SPLITS, apply_capture_mask, place_cameras, yaw_rotation
 from pcal_jax.data.render import render_panorama
 from pcal_jax.data.scenes import STYLE_SAMPLERS, STYLES, make_scene
@@ -87,9 +86,10 @@ class TargetSpec:
             raise ValueError(f"TargetSpec.domain must be one of {sorted(TARGET_DOMAINS)}, got {self.domain!r}")
         for field, length in (("scenes", 3), ("views", 2)):
             value = getattr(self, field)
-            if (not isinstance(value, tuple) or len(value) != length
-                    or any(isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0 for v in value)):
+            if not isinstance(value, tuple) or len(value) != length:
                 raise ValueError(f"TargetSpec.{field} must be a tuple of {length} non-negative ints, got {value!r}")
+            for i, v in enumerate(value):
+                validate.number(f"TargetSpec.{field}[{i}]", v, integer=True, low=0)
         if not 1 <= self.views[0] <= self.views[1]:
             raise ValueError(f"TargetSpec.views must satisfy 1 <= low <= high, got {self.views}")
 
@@ -362,7 +362,7 @@ def split_cache_path(config: DataConfig, split: str, *, cache_dir=None) -> Path:
 
 def _metadata(config: DataConfig, split: str) -> dict:
     # As JSON gives it back (tuples become lists), so a loaded file's metadata compares equal.
-    return json.loads(json.dumps({"config": dataclasses.asdict(config), "version": DATA_VERSION, "split": split}))
+    return io.as_json({"config": dataclasses.asdict(config), "version": DATA_VERSION, "split": split})
 
 
 def load_split(config: DataConfig, split: str, *, cache_dir=None, progress: bool = True) -> Tuple[Split, bool]:

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from pcal_jax import validate
 from pcal_jax.tasks.localization import matching, pose, retrieval, synthesis
 
 __all__ = ["LocalizationConfig", "Map", "Localization", "build_map", "localize", "downsample_depth", "pose_errors"]
@@ -61,14 +62,11 @@ class LocalizationConfig:
     def __post_init__(self):
         for name in ("grid_size", "num_yaws", "map_height", "map_width", "thumb_height", "thumb_width", "top_k",
                      "max_features", "min_inliers", "map_batch_size"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"LocalizationConfig.{name} must be a positive integer, got {value!r}")
+            validate.number(f"LocalizationConfig.{name}", getattr(self, name), integer=True, positive=True)
         if self.map_height % self.thumb_height or self.map_width % self.thumb_width:
             raise ValueError(f"LocalizationConfig: thumbnail {self.thumb_height}x{self.thumb_width} must divide the "
                              f"map size {self.map_height}x{self.map_width}")
-        if not 0 < self.ratio <= 1:
-            raise ValueError(f"LocalizationConfig.ratio must be in (0, 1], got {self.ratio}")
+        validate.number("LocalizationConfig.ratio", self.ratio, low=0, high=1, low_open=True)
 
 
 class Map(NamedTuple):
