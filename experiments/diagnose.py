@@ -32,6 +32,7 @@ scenes of ``experiments.sweep --validation``. Nothing is written; ``main`` retur
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import tempfile
 from pathlib import Path
@@ -126,10 +127,13 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
 
     ``records``: a sweep's cells (``experiments.report.read_results``); the online
     ``no_adaptation`` and ``bn_stats`` cells of adaptation seed ``seed`` are used. Returns rows
-    ``{"shift", "dataset", "MAE_source", "MAE", "gap", "appearance", "scale", "shape"}``:
-    gap = MAE − MAE_source (in domain); appearance = (MAE − MAE of bn_stats) / gap; scale =
-    (MAE − MAE with a per-image scale oracle) / gap; shape = 1 − appearance − scale (the two
-    closed shares can overlap, so shape is a remainder, not a measurement).
+    ``{"shift", "dataset", "MAE_source", "MAE", "gap", "appearance_closed", "scale_closed",
+    "appearance", "scale", "shape", "median_ratio"}``: gap = MAE − MAE_source (in domain);
+    appearance_closed = MAE − MAE of bn_stats and scale_closed = MAE − MAE with a per-image
+    scale oracle (metres); appearance and scale are those over the gap, shape = 1 − appearance −
+    scale (the two closed shares can overlap, so shape is a remainder, not a measurement). Where
+    the target is no harder than the source (gap ≤ 0) there is no gap to share out: the three
+    shares are NaN, the closed metres are still given.
     """
     in_domain = scale_gap(runner, runner.splits["source_val"])["MAE"]
     cells = {(r["shift"], r["method"]): r for r in records
@@ -147,9 +151,11 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
             oracle = scale_oracle(pred[keep], split.depths[keep])
             bn_mae = bn["MAE"] if name == "aggregated" else bn["per_dataset"][name]["MAE"]
             gap = oracle["MAE"] - in_domain
+            appearance_closed, scale_closed = oracle["MAE"] - bn_mae, oracle["MAE"] - oracle["MAE_scaled"]
             share = (lambda x: x / gap) if gap > 0 else (lambda x: float("nan"))
-            appearance, scale = share(oracle["MAE"] - bn_mae), share(oracle["MAE"] - oracle["MAE_scaled"])
+            appearance, scale = share(appearance_closed), share(scale_closed)
             rows.append({"shift": shift, "dataset": name, "MAE_source": in_domain, "MAE": oracle["MAE"], "gap": gap,
+                         "appearance_closed": appearance_closed, "scale_closed": scale_closed,
                          "appearance": appearance, "scale": scale, "shape": 1.0 - appearance - scale,
                          "median_ratio": oracle["median_ratio"]})
     return rows
@@ -159,9 +165,12 @@ def gap_anatomy_markdown(rows: Sequence[dict]) -> str:
     """``gap_anatomy``'s rows as a markdown table."""
     lines = ["| shift | data set | MAE (no adaptation) | gap over in-domain | appearance (bn_stats) | scale (oracle) "
              "| shape (rest) | median gt / pred |", "|---|---|---|---|---|---|---|---|"]
+    def share(x: float) -> str:  # NaN where there is no gap to share out (gap <= 0)
+        return "—" if math.isnan(x) else f"{100 * x:+.0f} %"
+
     for r in rows:
-        lines.append(f"| {r['shift']} | {r['dataset']} | {r['MAE']:.3f} | {r['gap']:+.3f} | {100 * r['appearance']:+.0f} % "
-                     f"| {100 * r['scale']:+.0f} % | {100 * r['shape']:+.0f} % | {r['median_ratio']:.2f} |")
+        lines.append(f"| {r['shift']} | {r['dataset']} | {r['MAE']:.3f} | {r['gap']:+.3f} | {share(r['appearance'])} "
+                     f"| {share(r['scale'])} | {share(r['shape'])} | {r['median_ratio']:.2f} |")
     return "\n".join(lines)
 
 

@@ -85,7 +85,12 @@ def test_gap_anatomy_reads_the_sweeps_cells(smoke_run, capsys):
         np.testing.assert_allclose(row["MAE"], expected, rtol=1e-5)
         bn = records[f"online/{row['shift']}/bn_stats/seed0"]
         bn_mae = bn["MAE"] if row["dataset"] == "aggregated" else bn["per_dataset"][row["dataset"]]["MAE"]
-        np.testing.assert_allclose(row["appearance"] * row["gap"], row["MAE"] - bn_mae, rtol=1e-6, atol=1e-9)
+        np.testing.assert_allclose(row["appearance_closed"], row["MAE"] - bn_mae, rtol=1e-6, atol=1e-9)
+        if row["gap"] > 0:
+            np.testing.assert_allclose(row["appearance"] * row["gap"], row["appearance_closed"], rtol=1e-6)
+            np.testing.assert_allclose(row["appearance"] + row["scale"] + row["shape"], 1.0, rtol=1e-6)
+        else:  # a target no harder than the source has no gap to share out
+            assert np.isnan(row["appearance"]) and np.isnan(row["scale"]) and np.isnan(row["shape"])
     assert "| shift | data set |" in capsys.readouterr().out
 
 
@@ -295,3 +300,14 @@ def test_data_seeds_are_other_rooms(tmp_path):
     assert records[0]["MAE"] != records[1]["MAE"]  # other rooms, another score
     with pytest.raises(SystemExit, match="0..9"):
         sweep.main(["--preset", "smoke", "--dry-run", "--data-seeds", "10"])
+
+
+def test_gap_anatomy_table_marks_a_target_with_no_gap():
+    from experiments.diagnose import gap_anatomy_markdown
+
+    row = {"shift": "small_scene", "dataset": "stanford", "MAE": 0.40, "gap": -0.05, "appearance": float("nan"),
+           "scale": float("nan"), "shape": float("nan"), "median_ratio": 0.95}
+    line = gap_anatomy_markdown([row, dict(row, dataset="omniscenes", gap=0.4, appearance=0.25, scale=0.5,
+                                                shape=0.25)]).splitlines()
+    assert line[2] == "| small_scene | stanford | 0.400 | -0.050 | — | — | — | 0.95 |"
+    assert line[3] == "| small_scene | omniscenes | 0.400 | +0.400 | +25 % | +50 % | +25 % | 0.95 |"
