@@ -99,7 +99,7 @@ def _smoke() -> SweepConfig:
         preset="smoke", data="smoke", model="smoke", pretrain_preset="smoke",
         adapt=AdaptConfig(
             learning_rate=1e-4, batch_size=2,
-            views=ViewConfig(num_views=2, fill_holes=True),
+            views=ViewConfig(num_views=2, fill_holes=True, per_loss=False),
             geometry=ChamferNormalOptions(num_points=128, chunk=128, scale_invariant=True),
         ),
         methods=("no_adaptation", "bn_stats", "flip", "gt_training", "ours"),
@@ -109,7 +109,7 @@ def _smoke() -> SweepConfig:
 
 
 def _default() -> SweepConfig:
-    # The paper's protocol on the embedded benchmark at 64x128. Five fields depart from the
+    # The paper's protocol on the embedded benchmark at 64x128. Six fields depart from the
     # official config, each chosen on held-out validation scenes (`--validation`, another data
     # seed), never on reported cells (docs/decisions.md has the numbers and commands).
     return SweepConfig(
@@ -123,11 +123,12 @@ def _default() -> SweepConfig:
             batch_size=1,
             views=ViewConfig(
                 num_views=10,
-                # 0.75 m per axis (official 0.5): with scale-invariant losses the views' metric
-                # translation is the only scale anchor, and a longer one anchors harder.
+                # 0.75 m per axis (official 0.5): a longer translation anchors the scale harder.
                 max_translation=0.75,
                 # Holes of the splat filled in the view image (official: left black).
                 fill_holes=True,
+                # One view serves Chamfer and normal (official: one each; half the view work).
+                per_loss=False,
             ),
             geometry=ChamferNormalOptions(
                 num_points=1024, chunk=512,

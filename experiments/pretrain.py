@@ -486,14 +486,26 @@ def ensure_source_checkpoint(preset: str = "default", *, out_dir: str | Path | N
     config = PRETRAIN_PRESETS[preset] if config is None else config
     out_dir = Path(out_dir) if out_dir is not None else REPO_ROOT / "results" / "pretrain" / preset
     candidates = [ckpt_lib.assets_dir() / f"source_{preset}.msgpack", out_dir / f"source_{preset}.msgpack"]
-    for path in candidates:
-        try:
-            if _matches(ckpt_lib.read_metadata(path), config):
-                return ckpt_lib.load_checkpoint(path, config=MODEL_PRESETS[config.model])
-        except (FileNotFoundError, io.CorruptFileError, ckpt_lib.ArchitectureMismatchError):
-            continue
-    run(config, out_dir, preset=preset, progress=progress)
-    return ckpt_lib.load_checkpoint(out_dir / f"source_{preset}.msgpack", config=MODEL_PRESETS[config.model])
+
+    def matching():
+        for path in candidates:
+            try:
+                if _matches(ckpt_lib.read_metadata(path), config):
+                    return ckpt_lib.load_checkpoint(path, config=MODEL_PRESETS[config.model])
+            except (FileNotFoundError, io.CorruptFileError, ckpt_lib.ArchitectureMismatchError):
+                continue
+        return None
+
+    found = matching()
+    if found is not None:
+        return found
+    # One process trains; another asking at the same time waits, then loads its result.
+    with io.file_lock(out_dir / ".train.lock"):
+        found = matching()
+        if found is None:
+            run(config, out_dir, preset=preset, progress=progress)
+            found = ckpt_lib.load_checkpoint(out_dir / f"source_{preset}.msgpack", config=MODEL_PRESETS[config.model])
+    return found
 
 
 def run(config: TrainConfig, out_dir: str | Path, *, preset: str, progress: bool = True,

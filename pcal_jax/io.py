@@ -7,7 +7,9 @@ new one, never a truncated one, and a corrupted file is detected instead of used
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import hashlib
 import io
 import json
@@ -27,6 +29,7 @@ __all__ = [
     "save_arrays",
     "load_arrays",
     "CorruptFileError",
+    "file_lock",
     "sha256_bytes",
     "sha256_file",
     "config_hash",
@@ -59,6 +62,25 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> Path:
             os.unlink(tmp)
         raise
     return path
+
+
+@contextlib.contextmanager
+def file_lock(path: str | os.PathLike):
+    """Hold an exclusive advisory lock on ``path`` (created if missing) for the block.
+
+    For work that several processes may start at once (two sweeps, or test workers, asking
+    for the same data cache or source checkpoint): the first builds it, the others wait and
+    then find it. ``flock`` locks are released by the OS when the holder dies, so a killed
+    process never leaves a stale lock.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle.fileno(), fcntl.LOCK_UN)
 
 
 def _umask() -> int:

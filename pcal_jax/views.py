@@ -33,12 +33,18 @@ class ViewConfig:
     fill_holes: a departure from the official code, which leaves the splat's holes black:
       fill them in the view *image* (push-pull) so the network sees no black speckle; the
       losses still use only valid pixels (docs/decisions.md).
+    per_loss: each of the Chamfer and normal terms gets its own ``num_views`` views, so an
+      image has 2·N views and the step twice the view forwards: the official code's form
+      (one fresh pose per loss per sample), hence the default. False: every view serves both
+      terms, half the view work (the ``default`` and ``smoke`` presets; docs/decisions.md
+      entry 9). Only ours and tent have both terms; the other view-based methods ignore it.
     """
 
     num_views: int = 10
     max_translation: float = 0.5
     splat_max_depth: float = 20.0
     fill_holes: bool = False
+    per_loss: bool = True
 
     def __post_init__(self):
         """Types and ranges of every field (``validate``): InvalidValue naming the field and value."""
@@ -46,6 +52,12 @@ class ViewConfig:
         validate.number("ViewConfig.max_translation", self.max_translation, low=0)
         validate.number("ViewConfig.splat_max_depth", self.splat_max_depth, positive=True)  # exp(-2 d / 0) is NaN
         validate.flag("ViewConfig.fill_holes", self.fill_holes)
+        validate.flag("ViewConfig.per_loss", self.per_loss)
+
+    @property
+    def views_per_image(self) -> int:
+        """Views made per image for the Chamfer and normal terms: N, or 2·N with ``per_loss``."""
+        return self.num_views * (2 if self.per_loss else 1)
 
 
 class Views(NamedTuple):

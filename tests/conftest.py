@@ -5,6 +5,10 @@ passes (runtime speed is irrelevant at 16×32) and share compiled programs acros
 through JAX's persistent cache (identical computations built by different closures hit it).
 Speed is measured by ``experiments.bench``, never here.
 
+``--xla_cpu_use_fusion_emitters=false``: XLA:CPU's newer fusion emitters cost compile time
+these shapes never win back (ours' step at 16×32: 24 s → 15 s to compile, the same loss to
+the last digit; ``BENCHMARKS.md``, "Test suite").
+
 Not ``--xla_backend_optimization_level=0``: it miscompiles chained bilinear sampling on this
 jaxlib (errors up to 0.85 on a [0, 1] image, caught by the pseudo-label and photometric tests).
 """
@@ -13,7 +17,7 @@ import os
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true")
+os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false")
 # The native kernels (pcal_jax.native) build into the repo's cache, not ~/.cache.
 os.environ.setdefault("PCAL_NATIVE_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "native"))
 
@@ -22,3 +26,9 @@ import jax  # noqa: E402  (after the environment above)
 _CACHE = Path(__file__).resolve().parents[1] / ".cache" / "jax-tests"
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+def pytest_xdist_auto_num_workers(config):
+    """``-n auto``: one worker per available core, at most 4 (each holds a JAX runtime and its
+    compiled programs; more workers than files that take long would only add start-up)."""
+    return max(1, min(len(os.sched_getaffinity(0)), 4))

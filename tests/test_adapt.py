@@ -1,5 +1,7 @@
 """Every method compiled into one step: runs under jit, no retrace, touches only what it may."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,7 +16,7 @@ from pcal_jax.protocols import PROTOCOLS, run_protocol
 from pcal_jax.views import ViewConfig
 
 H, W, B = 16, 32, 2
-CONFIG = AdaptConfig(views=ViewConfig(num_views=2), geometry=ChamferNormalOptions(num_points=64, chunk=64),
+CONFIG = AdaptConfig(views=ViewConfig(num_views=2, per_loss=False), geometry=ChamferNormalOptions(num_points=64, chunk=64),
                      batch_size=B, learning_rate=1e-3)
 
 
@@ -184,9 +186,12 @@ def test_steps_compile_without_ynnpack_fusions_on_cpu_and_compute_the_same(setup
 
 
 def test_rematerialised_network_gives_the_same_update(setup):
-    """remat_network trades memory for recomputation; the update must not change."""
+    """remat_network trades memory for recomputation; the update must not change.
+
+    gt_training: the cheapest step that differentiates through the network, which is all
+    ``remat_network`` wraps (every method's network apply is the same function)."""
     model, variables, batch = setup
-    method = get_method("ours")
+    method = get_method("gt_training")
     key = jax.random.PRNGKey(4)
     out = {}
     for remat in (False, True):
@@ -199,13 +204,24 @@ def test_rematerialised_network_gives_the_same_update(setup):
     assert _changed(variables["params"], out[True].params)  # the step did update
 
 
+def _objective_logs(method, model, variables, batch, config, key):
+    """``method``'s objective alone (no gradient), jitted: (loss, logs)."""
+    from pcal_jax.methods.base import LossInputs
+
+    predict = lambda im: model.apply(variables, im, train=False)
+    return jax.jit(lambda k: method.objective(LossInputs(batch=batch, key=k, predict=predict, predict_ref=predict,
+                                                         config=config, params=method.params)))(key)
+
+
 def test_method_params_reach_the_objective(setup):
-    """A method's own hyper-parameters come from its entry: zero weights make ours' loss 0."""
+    """A method's own hyper-parameters come from its entry: zero weights make ours' loss 0.
+
+    (That the adapter hands the entry's parameters to the objective is checked through a step by
+    the bn_stats momentum test; here the objective alone, which compiles in a fraction of a step.)"""
     model, variables, batch = setup
     silent = get_method("ours", {"stretch_weight": 0.0, "chamfer_weight": 0.0, "normal_weight": 0.0})
-    state0, step = build(silent, model, variables, CONFIG)
-    _, logs = step(state0, batch, jax.random.PRNGKey(5))
-    assert float(logs["loss"]) == 0.0 and float(logs["chamfer"]) > 0.0
+    loss, logs = _objective_logs(silent, model, variables, batch, CONFIG, jax.random.PRNGKey(5))
+    assert float(loss) == 0.0 and float(logs["chamfer"]) > 0.0
     with pytest.raises(KeyError, match="no field"):
         get_method("ours", {"chamfer_wieght": 1.0})
     with pytest.raises(KeyError, match="no hyper-parameters"):
@@ -229,3 +245,35 @@ def test_bn_stats_momentum_is_the_share_of_the_new_statistics(setup):
                                    jax.tree_util.tree_leaves(variables["batch_stats"])):
         expected = (np.asarray(flax_leaf) - m * np.asarray(old)) / (1 - m)
         np.testing.assert_allclose(np.asarray(new), expected, rtol=1e-4, atol=1e-5)
+
+
+def test_a_view_per_loss_gives_each_term_its_own_views(setup):
+    # With views.per_loss an image gets 2·N views: Chamfer is the mean over the first N, normal
+    # over the other N — checked against chamfer_normal_loss called on those views directly.
+    from pcal_jax import losses, stretch, views as views_lib
+
+    model, variables, batch = setup
+    cfg = CONFIG.replace(views=dataclasses.replace(CONFIG.views, per_loss=True))
+    n = cfg.views.num_views
+    assert cfg.views.views_per_image == 2 * n and CONFIG.views.views_per_image == n
+    key = jax.random.PRNGKey(5)
+    _, logs = _objective_logs(get_method("ours"), model, variables, batch, cfg, key)
+    predict = lambda im: model.apply(variables, im, train=False)
+    depth = predict(batch["images"])
+    key_views, key_points = jax.random.split(key)
+    made = dataclasses.replace(cfg.views, num_views=2 * n)
+
+    @jax.jit  # one image's terms over all 2·N views, called directly (one compile for every image)
+    def image_terms(kv, kp, image, d):
+        size = stretch.scene_size(d, cfg.scene_size)
+        v = views_lib.make_views(kv, image, d, made, cfg.scene_size, size=size)
+        return losses.chamfer_normal_loss(kp, d, predict(v.images), v.valid, v.rotation, v.translation,
+                                          options=cfg.geometry)
+
+    chamfer, normal = [], []
+    for i, (kv, kp) in enumerate(zip(jax.random.split(key_views, B), jax.random.split(key_points, B))):
+        terms = image_terms(kv, kp, batch["images"][i], depth[i])
+        chamfer.append(terms.chamfer[:n].mean())
+        normal.append(terms.normal[n:].mean())
+    np.testing.assert_allclose(float(logs["chamfer"]), float(np.mean(chamfer)), rtol=1e-4)
+    np.testing.assert_allclose(float(logs["normal"]), float(np.mean(normal)), rtol=1e-4)

@@ -213,13 +213,14 @@ def smoke_setup():
     return preset, model, variables
 
 
-@pytest.mark.parametrize("name", ALL_METHODS)
-def test_required_work_is_what_the_step_computes(smoke_setup, name):
+@pytest.mark.parametrize("name,per_loss", [(m, False) for m in ALL_METHODS] + [("ours", True), ("tent", True)])
+def test_required_work_is_what_the_step_computes(smoke_setup, name, per_loss):
     preset, model, variables = smoke_setup
-    config = preset.adapt
+    config = lib.with_knobs(preset.adapt, views_per_loss=per_loss)
     knobs = lib.knobs(config)
     method = lib.get_method(name)
-    b, n = knobs.batch_size, knobs.num_views
+    # A view per loss doubles the views ours/tent make (the official step's work).
+    b, n = knobs.batch_size, knobs.num_views * (2 if per_loss else 1)
     h, w = model.config.resolution
     batch = {"images": jnp.zeros((b, h, w, 3)), "weights": jnp.ones((b,))}
     for key in method.requires:

@@ -19,6 +19,7 @@ OFFICIAL = {
     "views.max_translation": 0.5,          # synth_max_trans [0.5, 0.5, 0.5]
     "views.splat_max_depth": 20.0,         # render weight exp(-2 d / 20)
     "views.fill_holes": False,             # render() leaves holes black
+    "views.per_loss": True,                # synth_view_loss and normal_loss each render their own pose
     "geometry.num_points": "all",          # knn_points over the whole cloud
     "geometry.num_neighbors": 15,          # nn_size = 15
     "geometry.max_sq_dist": 0.5,           # nn_dists < 0.5

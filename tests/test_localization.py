@@ -4,6 +4,10 @@
 - a query rendered at a known pose, localized against a reference with ground-truth depth:
   centimetre error; a query of another room and a blank query: a failure with a reason;
 - the batched view synthesis compiles once and equals the per-view ``warp``;
+- the experiment's rooms honour their target domain's rig (heights, capture mask on the image
+  only, layouts of the domain's mix);
+- the network-feature retrieval ranks first the map view at the query's own pose;
+- bootstrap intervals contain their point estimate and shrink with more queries;
 - the smoke preset end to end, resumed.
 """
 
@@ -18,10 +22,12 @@ import numpy as np
 import pytest
 
 from pcal_jax import sphere, warp
+from pcal_jax.data.domains import TARGET_DOMAINS
 from pcal_jax.data.render import render_panorama, sample_camera_positions
 from pcal_jax.data.scenes import make_scene
+from pcal_jax.model import make_model
 from pcal_jax.tasks.localization import (LocalizationConfig, build_map, estimate_pose, frames, localize, pose_errors,
-                                         retrieval, synthesis)
+                                         retrieval, retrieve, synthesis)
 
 pycolmap = pytest.importorskip("pycolmap", reason='needs the localization extra: pip install -e ".[localization]"')
 pytest.importorskip("cv2", reason='needs the localization extra: pip install -e ".[localization]"')
@@ -148,6 +154,95 @@ def test_retrieval_finds_the_view_and_its_yaw_shift():
     np.testing.assert_array_equal(best, [3])
 
 
+@pytest.fixture(scope="module")
+def domain_rooms():
+    from experiments.localization import Room
+
+    # Small renders: 64x128 features, a 16x32 network input, one query per band.
+    return {name: Room(name, 0, (64, 128), (16, 32), 1, distances=(1, 2), per_distance=1) for name in TARGET_DOMAINS}
+
+
+def test_rooms_honour_the_domain_rig(domain_rooms):
+    for name, room in domain_rooms.items():
+        domain = TARGET_DOMAINS[name]
+        low, high = domain.rig.height
+        heights = [room.reference[2]] + [position[2] for _, position, _ in room.queries]
+        assert all(low - 1e-9 <= z <= high + 1e-9 for z in heights), (name, heights)
+        assert room.layout in [layout for layout, _, _ in domain.layouts["target"]]
+        assert room.scene.style == domain.style
+        assert len(room.queries) == 2 and {d for d, _, _ in room.queries} == {1, 2}
+        for (delta, position, _), (_, translation) in zip(room.queries, room.query_poses):
+            np.testing.assert_allclose(translation, position - room.reference)
+            assert delta - 1 < np.linalg.norm(translation) <= delta
+        assert (room.depth > 0).all()  # the depth is whole: only the image is masked
+        for image in [room.image, room.net_image] + room.query_images:
+            assert image.dtype == np.float32 and not (image[image.shape[0] // 2] == 0).all()  # the horizon is seen
+            # The first and last rows (colatitude < 5.7° and > 174.3° at 16 rows or more) lie
+            # inside every mask's caps.
+            top, bottom = image[:1], image[-1:]
+            if domain.rig.mask == "polar_caps":
+                assert (top == 0).all() and (bottom == 0).all()  # black caps at both poles
+            else:  # the robot's dark body at the nadir, nothing at the zenith
+                assert 0 < bottom.max() <= 60 / 255 and not (top == 0).all()
+    # The tripod is set up anew at every station; the robot's camera has one height per room.
+    stanford, omni = domain_rooms["stanford"], domain_rooms["omniscenes"]
+    assert len({round(float(z), 6) for z in [stanford.reference[2]] + [p[2] for _, p, _ in stanford.queries]}) > 1
+    assert len({round(float(z), 6) for z in [omni.reference[2]] + [p[2] for _, p, _ in omni.queries]}) == 1
+
+
+def test_network_retrieval_ranks_first_the_view_at_the_query_pose():
+    model = make_model("smoke")  # any weights: the case is certain by construction
+    variables = jax.jit(lambda key: model.init(key, jnp.zeros((1, 32, 64, 3)), train=False))(jax.random.PRNGKey(0))
+    describe = retrieval.make_network_descriptor(model, variables)
+    scene = make_scene(5, size="medium", style="target")
+    image, depth = render_panorama(scene, sample_camera_positions(scene, 1, seed=0)[0], height=32, width=64)
+    config = LocalizationConfig(grid_extent=1.0, grid_size=3, num_yaws=4, map_height=32, map_width=64, top_k=3,
+                                retrieval="network")
+    world = build_map(image, depth, config, network=describe)
+    assert world.descriptors.shape == (36, 2, 16, 16)
+    np.testing.assert_allclose(jnp.sqrt(jnp.sum(world.descriptors ** 2, axis=(1, 2, 3))), 1.0, atol=1e-5)
+    for k in (0, 13, 16, 35):  # the query is the map's own view k, rendered at its pose
+        query = synthesis.synthesize_views(jnp.asarray(image), jnp.asarray(depth), jnp.asarray(world.rotations[k:k + 1]),
+                                           jnp.asarray(world.translations[k:k + 1]))[0][0]
+        found = retrieve(query, world, config)
+        assert len(found) == 3 and found[0] // 4 == k // 4, (k, found)  # its translation first (score 1)
+        if k % 4 == 0:  # and that view itself: yaw 0 aligns at shift 0, the smallest
+            assert found[0] == k, (k, found)
+    with pytest.raises(ValueError, match="needs network="):
+        build_map(image, depth, config)
+    with pytest.raises(ValueError, match="retrieval must be one of"):
+        LocalizationConfig(retrieval="netvlad")
+
+
+def test_bootstrap_intervals_contain_the_estimate_and_shrink_with_more_queries():
+    from experiments.localization import bootstrap_interval, summarize
+
+    rng = np.random.default_rng(0)
+    widths = []
+    for n in (40, 640):
+        hits = (rng.uniform(size=n) < 0.7).astype(float)
+        interval = bootstrap_interval(hits, np.mean, num_resamples=500)
+        assert interval.low <= interval.mean <= interval.high and interval.mean == hits.mean()
+        widths.append(interval.high - interval.low)
+        errors = np.where(rng.uniform(size=n) < 0.1, np.inf, rng.exponential(0.05, n))  # 10 % failures: ∞
+        median = bootstrap_interval(errors, np.median, groups=np.arange(n) % 8, num_resamples=500)
+        assert median.low <= median.mean <= median.high < np.inf
+    assert widths[1] < 0.5 * widths[0]  # 16x the queries: about a quarter of the width
+    assert bootstrap_interval(np.ones(5)) == (1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="non-empty"):
+        bootstrap_interval([])
+    # The table's rows: every metric an interval around its value, per domain and pooled.
+    records = [{"method": "ours", "domain": d, "room": r, "depth_mae": 0.1,
+                "queries": [{"delta": 1, "success": True, "t_err_m": 0.05 * (i + 1), "R_err_deg": 1.0,
+                             "retrieved_nearest": True, "retrieved_top1": i % 2 == 0} for i in range(4)]}
+               for d in ("stanford", "omniscenes") for r in range(3)]
+    table = summarize(records)
+    assert set(table) == {"stanford", "omniscenes", "pooled"} and table["pooled"]["ours"][1]["n"] == 24
+    for metric in ("t_err_m", "R_err_deg", "acc_0.1m_5deg", "acc_0.2m_10deg"):
+        row = table["pooled"]["ours"][1][metric]
+        assert row.low <= row.mean <= row.high
+
+
 def test_the_library_imports_without_the_extra():
     code = ("import sys; sys.modules['cv2'] = None; sys.modules['pycolmap'] = None\n"
             "import pcal_jax.tasks.localization as loc\n"
@@ -164,14 +259,16 @@ def test_smoke_preset_end_to_end_and_resume(tmp_path):
     assert localization.main(["--preset", "smoke", "--out", str(tmp_path), "--no-progress"]) == 0
     lines = (tmp_path / "units.jsonl").read_text().splitlines()
     records = [json.loads(line) for line in lines]
-    assert [r["cell"] for r in records] == ["gt_depth/room0", "no_adaptation/room0", "ours/room0"]
+    assert [r["cell"] for r in records] == ["gt_depth/stanford/room0", "no_adaptation/stanford/room0",
+                                            "ours/stanford/room0"]
     gt = records[0]
     assert gt["depth_mae"] == 0.0 and len(gt["queries"]) == 2 and gt["num_map_views"] == 18
-    for q in gt["queries"]:  # ground-truth depth localizes even the smoke preset's 64x128 queries
+    for q in gt["queries"]:  # ground-truth depth localizes even the smoke preset's 128x256 masked queries
         assert q["success"] and q["t_err_m"] < 0.2, q
     assert records[1]["depth_mae"] > 0.05  # the source network under the dataset shift is wrong
     table = (tmp_path / "tables.md").read_text()
-    assert "paper (real data, OmniScenes)" in table and "| gt_depth |" in table
+    assert "paper (real data, OmniScenes)" in table and "| gt_depth | stanford |" in table
+    assert "ours − no_adaptation" in table and " [" in table  # intervals beside the values
     assert (tmp_path / "queries.png").stat().st_size > 1000
     # A rerun resumes (nothing to do); another config in the same folder is refused.
     assert localization.main(["--preset", "smoke", "--out", str(tmp_path), "--no-progress"]) == 0

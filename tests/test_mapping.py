@@ -113,7 +113,10 @@ def test_the_agent_never_passes_through_a_wall():
         bumps += bumped
     poses = np.stack(poses)
     assert bumps > 10 and np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum() > 15.0
-    mesh = plan.scene.mesh
+    _assert_never_crosses_the_mesh(plan.scene.mesh, poses, agent.radius)
+
+
+def _assert_never_crosses_the_mesh(mesh, poses, radius):
     for z in (0.3, 0.9, 1.4):  # against the mesh itself: no move crosses a surface ...
         a, b = poses[:-1, :2], poses[1:, :2]
         step = np.linalg.norm(b - a, axis=1)
@@ -125,7 +128,7 @@ def test_the_agent_never_passes_through_a_wall():
         assert not crossed.any()
         # ... and the body (a cylinder of the agent's radius) never overlaps one.
         _, distance, _ = mesh.nearest.on_surface(np.column_stack([poses[:, :2], np.full(len(poses), z)]))
-        assert distance.min() >= agent.radius - 1e-6
+        assert distance.min() >= radius - 1e-6
 
 
 def _reference_evidence(depth, pose, spec, config):
@@ -213,24 +216,167 @@ def test_the_core_imports_without_shapely():
 def test_navigation_smoke_end_to_end_and_resume(tmp_path, capsys):
     # no_adaptation only: compiling an adapting method's step costs ~1 min on this CPU (the
     # calibration goes through the library's run_protocol, tested in test_protocols).
-    args = ["--preset", "smoke", "--methods", "no_adaptation", "--steps", "10", "--out", str(tmp_path),
-            "--no-progress"]
+    args = ["--preset", "smoke", "--methods", "no_adaptation", "--steps", "10", "--explore-steps", "30",
+            "--out", str(tmp_path), "--no-progress"]
     assert navigation.main(args) == 0
     lines = (tmp_path / "units.jsonl").read_text().splitlines()
     records = {r["cell"]: r for r in map(json.loads, lines)}
-    assert set(records) == {"plan1/gt_depth", "plan1/no_adaptation"}
+    assert set(records) == {"plan1/gt_depth", "plan1/no_adaptation", "plan1/explore/gt_depth",
+                            "plan1/explore/no_adaptation"}
     assert records["plan1/no_adaptation"]["calibration_steps"] == 0
+    for name in ("gt_depth", "no_adaptation"):  # each agent's own episode, scored on the truth
+        r = records[f"plan1/explore/{name}"]
+        assert r["task"] == "explore" and r["steps"] == 30 and isinstance(r["collisions"], int)
+        assert 0 < r["explored_area_half_m2"] <= r["explored_area_m2"] <= r["floor_area_m2"]
+    assert records["plan1/explore/gt_depth"]["depth_mae_after_calibration"] == 0.0
+    assert records["plan1/explore/gt_depth"]["explored_area_m2"] > records["plan1/explore/gt_depth"]["explored_area_half_m2"]
     # The reference map equals itself; the network's map does not.
     assert records["plan1/gt_depth"]["chamfer_gt_depth_m"] == 0.0
     assert records["plan1/no_adaptation"]["chamfer_gt_depth_m"] > 0.0
     assert records["plan1/no_adaptation"]["psnr_gt_depth"] < 100
     table = (tmp_path / "table.md").read_text()
     assert "The paper's numbers" in table and "| No Adaptation | 28.42 | 7822 | 7.27 |" in table
-    assert (tmp_path / "maps.png").stat().st_size > 1000
+    assert "Table B.1 (a) layout: exploration" in table and "Table B.1 (b) layout" in table
+    assert (tmp_path / "maps.png").stat().st_size > 1000 and (tmp_path / "explore_maps.png").stat().st_size > 1000
     before = (tmp_path / "units.jsonl").read_bytes()
     capsys.readouterr()
     assert navigation.main(args) == 0
-    assert "2 already done, 0 to run" in capsys.readouterr().out
+    assert "4 already done, 0 to run" in capsys.readouterr().out
     assert (tmp_path / "units.jsonl").read_bytes() == before
-    with pytest.raises(SystemExit, match="another config"):
-        navigation.main(args + ["--steps", "11"])
+    # A torn last line (a crash mid-append) is dropped and only that unit reruns.
+    (tmp_path / "units.jsonl").write_bytes(b"".join(before.splitlines(True)[:-1]) + b'{"cell": "plan1/expl')
+    assert navigation.main(args) == 0
+    assert "3 already done, 1 to run" in capsys.readouterr().out
+    for changed in (["--steps", "11"], ["--explore-steps", "31"]):
+        with pytest.raises(SystemExit, match="another config"):
+            navigation.main(args + changed)
+    # The exploration's fields leave the fixed task's hash alone (and the other way round).
+    config = navigation.get_config("smoke")
+    assert navigation.config_hash(config, "fixed") == navigation.config_hash(config.replace(explore_steps=50), "fixed")
+    assert navigation.config_hash(config, "explore") == navigation.config_hash(config.replace(steps=50), "explore")
+
+
+# ---------------------------------------------------------------------------------- exploration
+
+
+def test_frontier_cells_and_clusters_match_brute_force_definitions():
+    rng = np.random.default_rng(7)
+    image = rng.choice(np.array([0.0, 0.5, 1.0], np.float32), size=(23, 17), p=[0.5, 0.3, 0.2])
+    image[:8, :8] = 0.0  # a free block with unknown around it: a long frontier
+    nx, ny = image.shape
+    expected = np.zeros(image.shape, bool)
+    for i in range(nx):
+        for j in range(ny):
+            neighbours = [(i + di, j + dj) for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1))
+                          if 0 <= i + di < nx and 0 <= j + dj < ny]
+            expected[i, j] = image[i, j] == 0.0 and any(image[a, b] == 0.5 for a, b in neighbours)
+    frontier = mapping.frontier_cells(image)
+    np.testing.assert_array_equal(frontier, expected)
+    assert 10 < expected.sum() < expected.size
+    # Clusters: 8-connected components by a flood fill, those of >= 3 cells kept.
+    labels = mapping.frontier_clusters(frontier, 3)
+    seen, kept = np.zeros(image.shape, bool), np.zeros(image.shape, bool)
+    for i, j in zip(*np.nonzero(expected)):
+        if seen[i, j]:
+            continue
+        stack, component = [(i, j)], []
+        seen[i, j] = True
+        while stack:
+            a, b = stack.pop()
+            component.append((a, b))
+            for da in (-1, 0, 1):
+                for db in (-1, 0, 1):
+                    c, d = a + da, b + db
+                    if 0 <= c < nx and 0 <= d < ny and expected[c, d] and not seen[c, d]:
+                        seen[c, d] = True
+                        stack.append((c, d))
+        if len(component) >= 3:
+            for a, b in component:
+                kept[a, b] = True
+            assert len({labels[a, b] for a, b in component}) == 1  # one label per component
+    np.testing.assert_array_equal(labels > 0, kept)
+    with pytest.raises(ValueError, match="map image"):
+        mapping.frontier_cells(np.zeros((3, 3, 2)))
+
+
+def test_the_planner_avoids_inflated_obstacles_and_reaches_the_target():
+    spec = mapping.GridSpec((0.0, 0.0), 0.1, (40, 30))
+    image = np.zeros(spec.shape, np.float32)
+    image[20, :] = 1.0  # a wall across the map at x = 2.05 m ...
+    image[20, 12:20] = 0.0  # ... with a 0.8 m door
+    image[25:, :] = 0.5  # unknown beyond x = 2.5 m: traversable
+    config, radius = mapping.ExploreConfig(), 0.18
+    costs = mapping.planning_costs(image, spec, radius=radius, config=config)
+    start, target = (5, 3), (35, 26)
+    candidates = np.zeros(spec.shape, bool)
+    candidates[target] = True
+    goal, path = mapping.plan(costs, start, candidates)
+    assert goal == target and tuple(path[0]) == start and tuple(path[-1]) == target
+    assert np.abs(np.diff(path, axis=0)).max() == 1  # 8-connected steps
+    centres = spec.centres()
+    walls = centres[image == 1.0]
+    on_path = centres[path[:, 0], path[:, 1]]
+    clearance = np.linalg.norm(on_path[:, None] - walls[None], axis=-1).min(axis=1)
+    assert clearance.min() > radius + config.margin  # every cell of the path keeps off the inflated wall
+    crossing = path[path[:, 0] == 20]
+    assert len(crossing) and np.all((crossing[:, 1] >= 12) & (crossing[:, 1] < 20))  # through the door
+    # The nearest of two targets; none reachable once the door is shut.
+    candidates[8, 3] = True
+    assert mapping.plan(costs, start, candidates)[0] == (8, 3)
+    assert mapping.plan(costs, start, candidates, keep=target)[0] == target
+    shut = image.copy()
+    shut[20, :] = 1.0
+    only_far = np.zeros(spec.shape, bool)
+    only_far[target] = True
+    assert mapping.plan(mapping.planning_costs(shut, spec, radius=radius, config=config), start, only_far) == (None, None)
+    with pytest.raises(ValueError, match="start"):
+        mapping.plan(costs, (20, 0), candidates)
+    # Steering: facing +y (yaw 0); a path ahead, to the right (+x), to the left (-x).
+    pose = np.array([1.0, 1.0, 0.0])
+    step = lambda d: mapping.action_toward(pose, pose[:2] + np.outer(np.linspace(0.1, 1.0, 10), d),  # noqa: E731
+                                           turn_deg=30.0, lookahead=0.3)
+    assert (step([0.0, 1.0]), step([1.0, 0.0]), step([-1.0, 0.0])) == (0, 2, 1)
+
+
+@pytest.fixture(scope="module")
+def exploring():
+    """A ground-truth-depth frontier agent's 60 steps on floor plan 1 at 16 × 32."""
+    plan = make_floorplan(1)
+    checker = mapping.CollisionChecker(plan.scene.mesh, mapping.AgentConfig())
+    config = mapping.MapperConfig(max_range=3.2)
+    bounds = plan.scene.mesh.bounds
+    spec = mapping.grid_for_bounds(bounds[0, :2], bounds[1, :2], CELL)
+    truth = mapping.true_map(plan.scene.mesh, spec, config.obstacle_low, config.obstacle_high)
+    render = mapping.PanoramaCache(plan.scene, height=16, width=32, camera_height=config.camera_height)
+    start = np.append(mapping.open_point(plan.rooms, checker), 0.0)
+    run = lambda steps, prefix=None: mapping.explore(render, checker, start, lambda images, depths: depths,  # noqa: E731
+                                                     steps=steps, spec=spec, mapper=config, prefix=prefix)[0]
+    return plan, checker, spec, truth, config, run, run(60)
+
+
+def test_a_ground_truth_depth_explorer_gains_area_and_never_passes_through_a_wall(exploring):
+    plan, checker, spec, truth, config, run, episode = exploring
+    poses = episode.trajectory.poses
+    free = truth.inside & ~truth.occupied
+    half = mapping.explored_on_truth(episode.depths[:30], poses[:30], spec, config, free)
+    full = mapping.explored_on_truth(episode.depths, poses, spec, config, free)
+    assert 0 < half < full <= truth.floor_area
+    assert np.linalg.norm(np.diff(poses[:, :2], axis=0), axis=1).sum() > 3.0  # it went somewhere
+    # Positions against the true footprint (shapely distance, not the checker's predicate) ...
+    shapely = pytest.importorskip("shapely")
+    distance = shapely.distance(checker.obstacles, shapely.points(poses[:, :2]))
+    assert distance.min() >= checker.config.radius - 1e-9
+    # ... and every move against the mesh itself; a collision leaves the pose where it was.
+    _assert_never_crosses_the_mesh(plan.scene.mesh, poses, checker.config.radius)
+    stuck = episode.trajectory.collisions
+    np.testing.assert_array_equal(poses[1:][stuck], poses[:-1][stuck])
+
+
+def test_an_exploration_resumed_from_its_prefix_is_the_same_episode(exploring):
+    plan, checker, spec, truth, config, run, episode = exploring
+    prefix = run(25)
+    resumed = run(60, prefix)
+    for name in ("poses", "odometry", "actions", "collisions"):
+        np.testing.assert_array_equal(getattr(resumed.trajectory, name), getattr(episode.trajectory, name))
+    np.testing.assert_array_equal(resumed.predicted, episode.predicted)
+    assert not np.array_equal(episode.trajectory.odometry, episode.trajectory.poses)  # odometry is noisy

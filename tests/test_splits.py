@@ -148,6 +148,29 @@ def test_second_load_reads_the_cache(built):
     io.save_arrays(path, {**arrays, "depths": arrays["depths"] - 1.0}, metadata=metadata)  # restore
 
 
+def test_a_build_waits_for_the_process_holding_the_lock_then_loads_its_file(built, tmp_path):
+    # Two sweeps (or test workers) asking for one missing split: the second waits on the lock
+    # and then reads what the first wrote, instead of rendering it again.
+    import threading
+
+    _, out, _ = built
+    cache = tmp_path / "shared"
+    path = split_cache_path(TINY, "small", cache_dir=cache)
+    result = {}
+    waiter = threading.Thread(target=lambda: result.update(
+        zip(("split", "built"), load_split(TINY, "small", cache_dir=cache, progress=False))))
+    with io.file_lock(path.parent / f".{path.name}.lock"):
+        waiter.start()
+        waiter.join(0.5)
+        assert waiter.is_alive()  # blocked on the lock, not building
+        marked = splits_mod._to_arrays(out["small"])
+        marked["depths"] = marked["depths"] + 1.0  # what "the first process" wrote, recognisably
+        io.save_arrays(path, marked, metadata=splits_mod._metadata(TINY, "small"))
+    waiter.join(60)
+    assert result["built"] is False
+    np.testing.assert_allclose(result["split"].depths, out["small"].depths + 1.0)
+
+
 @pytest.mark.parametrize("damage", ["truncate", "flip", "garbage", "stale"])
 def test_damaged_cache_is_detected_and_rebuilt(built, damage):
     cache, out, _ = built

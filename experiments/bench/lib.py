@@ -31,6 +31,7 @@ KNOB_FIELDS = {
     "knn_chunk": "geometry.chunk",
     "max_sq_dist": "geometry.max_sq_dist",
     "max_translation": "views.max_translation",
+    "views_per_loss": "views.per_loss",
     "learning_rate": "learning_rate",
 }
 
@@ -45,6 +46,7 @@ class Knobs(NamedTuple):
     knn_chunk: int
     max_sq_dist: float
     max_translation: float
+    views_per_loss: bool
     pseudo_label_rotations: int
     learning_rate: float
 

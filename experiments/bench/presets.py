@@ -48,12 +48,13 @@ class BenchPreset:
     torch_batches: Tuple[int, ...]
     timeout_s: int
     step_compiler_options: Optional[Tuple[Tuple[str, str], ...]] = None
+    per_loss_step: bool = False  # also time ours with a view per loss (views.per_loss), the official work
 
 
 def bench_presets() -> Dict[str, BenchPreset]:
-    # The paper setting: batch 4, one synthetic view shared by Chamfer and normal (the
-    # official step it is compared with), M = 4096 points per cloud.
-    paper_adapt = lib.with_knobs(lib.preset_config("paper"), num_views=1)
+    # The paper setting: batch 4, M = 4096 points per cloud, one synthetic view shared by
+    # Chamfer and normal, and beside it the official step's work: one view per loss (2 per image).
+    paper_adapt = lib.with_knobs(lib.preset_config("paper"), num_views=1, views_per_loss=False)
     return {
         "smoke": BenchPreset("smoke", "smoke", lib.preset_config("smoke"), repeats=2, methods=("ours", "flip"),
                              knn_points=(64, 128), knn_clouds=2, subsample_points=(64, 128),
@@ -69,7 +70,8 @@ def bench_presets() -> Dict[str, BenchPreset]:
                              subsample_points=(1024, 4096, 16384),
                              scaling_batches=(1, 4), scaling_views=(1,), devices=(1, 2),
                              network_batches=(1,), torch_batches=(1, 4), timeout_s=3600,
-                             step_compiler_options=tuple(lib.step_compiler_options(memory_optimized=True).items())),
+                             step_compiler_options=tuple(lib.step_compiler_options(memory_optimized=True).items()),
+                             per_loss_step=True),
     }
 
 

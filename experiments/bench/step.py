@@ -42,6 +42,8 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     model = make_model(preset.model)
     height, width = model.config.resolution
     b, n = knobs.batch_size, knobs.num_views
+    # Views the step makes per image: 2·N_aug when ours/tent give each loss its own (views.per_loss).
+    n_made = config.views.views_per_image if method.name in ("ours", "tent") else n
     branches = tuple(task.get("branches", ("none",)))
     repeats = task_repeats(task, preset)
     batch = step_batch(method, b, height, width)
@@ -59,7 +61,8 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     rss_setup = peak_rss_mb()
 
     compiled, compile_s = compile_jitted(adapter.step, states[branches[0]], batch, key)
-    out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "M": knobs.num_points,
+    out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "views_per_loss": knobs.views_per_loss,
+                           "M": knobs.num_points,
                            "resolution": [height, width], "compile_s": compile_s, "compiler_options": options,
                            "xla_memory": xla_memory(compiled), "rss_after_setup_mb": rss_setup,
                            "rss_after_compile_mb": peak_rss_mb()}
@@ -85,7 +88,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
         out["step_running_peak_rss_mb"] = running_peaks
 
     work_by_branch = {
-        br: required_work(method.name, b, n, pseudo_label_rotations=knobs.pseudo_label_rotations,
+        br: required_work(method.name, b, n_made, pseudo_label_rotations=knobs.pseudo_label_rotations,
                           stretch_taken=logs[br].get("stretch_views", 0.0) > 0) if task.get("network", True) else []
         for br in branches
     }
@@ -115,7 +118,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     out["required_work"] = {br: [f"{kind}@{nb}" for kind, nb in work] for br, work in work_by_branch.items()}
     out["required_s"] = {br: float(sum(median(net_times[k]) for k in work)) if work else 0.0
                          for br, work in work_by_branch.items()}
-    out["samples"] = augmented_samples(method.name, b, n)
+    out["samples"] = augmented_samples(method.name, b, n_made)
     if task.get("profile"):
         br = branches[0]
         out["profile_ms"] = profile_breakdown(compiled, (states[br], batch, key), reps=1 if repeats <= 2 else 2)
@@ -227,6 +230,10 @@ def plan_step(preset, methods, base):
         if m == "ours":
             task["profile"] = True
         out.append((task, {}))
+        if m == "ours" and preset.per_loss_step:
+            # The official step's work: each loss on its own view (beside the shared-view step).
+            out.append(({**base, "kind": "step", "method": m, "branches": ["none", "stretch"],
+                         "overrides": {"views_per_loss": True}}, {}))
     return out
 
 
@@ -281,7 +288,8 @@ def render_step(results: Sequence[Mapping[str, Any]], preset) -> str:
         for br, median_s in r["step_median_s"].items():
             req = r.get("required_s", {}).get(br) or 0.0
             stretch = r["logs"].get(br, {}).get("stretch_views")
-            name = r["method"] + (f" (stretch {'taken' if stretch and stretch > 0 else 'not taken'})"
+            name = r["method"] + (f" (stretch {'taken' if stretch and stretch > 0 else 'not taken'}"
+                                  f"{', a view per loss' if r.get('views_per_loss') else ''})"
                                   if r["method"] in ("ours", "tent") else "")
             rows.append([
                 name, fmt_s(median_s), fmt_s(median_s / max(r["samples"], 1)), f"{r['compile_s']:.1f} s",

@@ -34,7 +34,7 @@ import dataclasses
 import os
 import warnings
 from pathlib import Path
-from typing import Dict, Mapping, NamedTuple, Tuple
+from typing import Dict, Mapping, NamedTuple, Optional, Tuple
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -374,20 +374,33 @@ def load_split(config: DataConfig, split: str, *, cache_dir=None, progress: bool
     """
     path = split_cache_path(config, split, cache_dir=cache_dir)
     expected = _metadata(config, split)
+    loaded = _load_cached(path, expected, split, config)
+    if loaded is not None:
+        return loaded, False
+    # One process builds a missing split; others asking at the same time wait, then load it.
+    with io.file_lock(path.parent / f".{path.name}.lock"):
+        loaded = _load_cached(path, expected, split, config, warn=False)
+        if loaded is not None:
+            return loaded, False
+        fresh = build_split(config, split, progress=progress)
+        io.save_arrays(path, _to_arrays(fresh), metadata=expected)
+    return fresh, True
+
+
+def _load_cached(path: Path, expected: Mapping, split: str, config: DataConfig, *, warn: bool = True) -> Optional[Split]:
+    """The cached split at ``path`` if it is whole and holds ``expected``'s data, else None."""
     try:
         arrays, metadata = io.load_arrays(path)
         if metadata != expected:
             raise io.CorruptFileError(f"{path} holds other data ({metadata.get('split')}, version {metadata.get('version')})")
-        loaded = _from_arrays(split, arrays, config)
-        return loaded, False
+        return _from_arrays(split, arrays, config)
     except FileNotFoundError:
-        pass
+        return None
     except (io.CorruptFileError, KeyError, ValueError, TypeError) as error:
-        # Never use a damaged file: say so and rebuild it.
-        warnings.warn(f"rebuilding data cache {path.name}: {error}", RuntimeWarning, stacklevel=2)
-    fresh = build_split(config, split, progress=progress)
-    io.save_arrays(path, _to_arrays(fresh), metadata=expected)
-    return fresh, True
+        # Never use a damaged file: say so (once) and rebuild it.
+        if warn:
+            warnings.warn(f"rebuilding data cache {path.name}: {error}", RuntimeWarning, stacklevel=3)
+        return None
 
 
 def _to_arrays(split: Split) -> dict:

@@ -31,7 +31,9 @@ def ours_objective(x: LossInputs) -> Tuple[Array, Dict[str, Array]]:
     stop-gradient) and switches its stretch term; the network predicts every view (one
     batched forward of B·N_aug); Chamfer and normal terms compare D̂ moved into each view
     with the view's prediction, the stretch term compares D̂ with the frozen reference
-    network's stretched predictions.
+    network's stretched predictions. With ``views.per_loss`` an image gets 2·N_aug views:
+    the Chamfer term averages over the first N_aug, the normal term over the other N_aug
+    (the official code's one pose per loss).
     """
     cfg, hp = x.config, x.params
     images, weights = x.batch["images"], x.batch["weights"]
@@ -39,13 +41,15 @@ def ours_objective(x: LossInputs) -> Tuple[Array, Dict[str, Array]]:
     n = cfg.views.num_views
     if n < 1:
         raise ValueError("ours needs at least one synthetic view per image (views.num_views >= 1)")
+    made = cfg.views.views_per_image  # N, or 2·N when each loss has its own views
+    view_config = dataclasses.replace(cfg.views, num_views=made)
     depth = x.predict(images)
     size = jax.vmap(lambda d: stretch.scene_size(d, cfg.scene_size))(depth)
     key_views, key_points = jax.random.split(x.key)
-    image_views = jax.vmap(lambda k, im, d, s: views.make_views(k, im, d, cfg.views, cfg.scene_size, size=s))(
+    image_views = jax.vmap(lambda k, im, d, s: views.make_views(k, im, d, view_config, cfg.scene_size, size=s))(
         jax.random.split(key_views, b), images, jax.lax.stop_gradient(depth), size
     )
-    view_depth = x.predict(image_views.images.reshape(b * n, h, w, 3)).reshape(b, n, h, w)
+    view_depth = x.predict(image_views.images.reshape(b * made, h, w, 3)).reshape(b, made, h, w)
     # One draw of D̂'s points and normals serves all of an image's views.
     terms = jax.vmap(lambda k, d, vd, vv, r, t: losses.chamfer_normal_loss(k, d, vd, vv, r, t, options=cfg.geometry))(
         jax.random.split(key_points, b), depth, view_depth, image_views.valid, image_views.rotation,
@@ -62,7 +66,8 @@ def ours_objective(x: LossInputs) -> Tuple[Array, Dict[str, Array]]:
     # cond: the batch decides together, so no operand is broadcast per image).
     needed = jnp.any((size.small | size.large) & (weights > 0))
     stretch_values = jax.lax.cond(needed, stretch_terms, lambda: jnp.zeros((b,), depth.dtype))
-    chamfer, normal = terms.chamfer.mean(axis=1), terms.normal.mean(axis=1)
+    normal_views = slice(n, None) if cfg.views.per_loss else slice(None)
+    chamfer, normal = terms.chamfer[:, :n].mean(axis=1), terms.normal[:, normal_views].mean(axis=1)
     per_image = hp.stretch_weight * stretch_values + hp.chamfer_weight * chamfer + hp.normal_weight * normal
     logs = {
         "stretch": weighted_mean(stretch_values, weights),

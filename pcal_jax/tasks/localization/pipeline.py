@@ -2,18 +2,20 @@
 
 ``build_map`` renders the reference (image, depth) at N_t translations × N_r yaws in one jit
 call and keeps each view's global descriptor; ``localize`` retrieves the best map views for a
-query, matches local features between the query and each candidate view re-rendered at full
-resolution, lifts the candidates' matched pixels to 3-D with their synthesized depth, and
+query (``LocalizationConfig.retrieval``: a grey thumbnail, or the depth network's own encoder
+features), matches local features between the query and each candidate view re-rendered at
+full resolution, lifts the candidates' matched pixels to 3-D with their synthesized depth, and
 solves the query's pose with panoramic PnP-RANSAC + refinement. Stand-ins for the paper's
-learned parts (no weights offline): a yaw-invariant grey-thumbnail correlation for NetVLAD
-(``retrieval``), OpenCV SIFT for SuperPoint (``matching``); pycolmap for the pose (``pose``).
+learned parts (no weights offline): a yaw-invariant correlation of a thumbnail or of the
+network's features for NetVLAD (``retrieval``), OpenCV SIFT for SuperPoint (``matching``);
+pycolmap for the pose (``pose``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import NamedTuple, Tuple
+from typing import Callable, NamedTuple, Optional, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +24,7 @@ import numpy as np
 from pcal_jax import validate
 from pcal_jax.tasks.localization import matching, pose, retrieval, synthesis
 
-__all__ = ["LocalizationConfig", "Map", "Localization", "build_map", "localize", "downsample_depth", "pose_errors"]
+__all__ = ["LocalizationConfig", "Map", "Localization", "build_map", "retrieve", "localize", "downsample_depth", "pose_errors"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -34,7 +36,10 @@ class LocalizationConfig:
     map_height, map_width: resolution at which the map's N_t·N_r views are rendered for
       retrieval (the reference is area-averaged to it); candidates are re-rendered at the
       reference's own resolution for local features.
-    thumb_height, thumb_width: global descriptor size (must divide map and query sizes).
+    retrieval: the global descriptor, ``"thumbnail"`` (a grey thumb_height × thumb_width
+      thumbnail; the default, it retrieves better: ``retrieval``'s docstring) or ``"network"`` (the depth network's bottleneck features: pass
+      ``network=retrieval.make_network_descriptor(model, variables)`` to ``build_map``).
+    thumb_height, thumb_width: thumbnail size (must divide map and query sizes).
     top_k: candidate views matched per query (distinct translations).
     max_features, contrast_threshold, ratio: SIFT keypoints per image, OpenCV's contrast
       threshold, Lowe's ratio.
@@ -48,6 +53,7 @@ class LocalizationConfig:
     num_yaws: int = 8
     map_height: int = 64
     map_width: int = 128
+    retrieval: str = "thumbnail"
     thumb_height: int = 16
     thumb_width: int = 32
     top_k: int = 5
@@ -67,11 +73,16 @@ class LocalizationConfig:
             raise ValueError(f"LocalizationConfig: thumbnail {self.thumb_height}x{self.thumb_width} must divide the "
                              f"map size {self.map_height}x{self.map_width}")
         validate.number("LocalizationConfig.ratio", self.ratio, low=0, high=1, low_open=True)
+        if self.retrieval not in retrieval.DESCRIPTORS:
+            raise ValueError(f"LocalizationConfig.retrieval must be one of {', '.join(retrieval.DESCRIPTORS)}, "
+                             f"got {self.retrieval!r}")
 
 
 class Map(NamedTuple):
     """A reference's map: image (H, W, 3) and depth (H, W) at full resolution, the views'
-    poses rotations (N, 3, 3) / translations (N, 3) and global descriptors (N, h, w)."""
+    poses rotations (N, 3, 3) / translations (N, 3) and global descriptors (N, h, w[, C]);
+    ``describe`` maps map-size images (B, h_map, w_map, 3) to such descriptors (the query's
+    too)."""
 
     image: jax.Array
     depth: jax.Array
@@ -79,6 +90,7 @@ class Map(NamedTuple):
     translations: np.ndarray
     descriptors: jax.Array
     num_yaws: int
+    describe: Callable
 
 
 class Localization(NamedTuple):
@@ -119,16 +131,26 @@ def _factor(height: int, width: int, to_height: int, to_width: int) -> int:
     return height // to_height
 
 
-def build_map(image, depth, config: LocalizationConfig = LocalizationConfig()) -> Map:
+@functools.partial(jax.jit, static_argnames=("batch_size", "max_depth"))
+def _views(image, depth, rotations, translations, *, batch_size, max_depth):
+    return synthesis.synthesize_views(image, depth, rotations, translations, fill_holes=True, max_depth=max_depth,
+                                      batch_size=batch_size)[0]
+
+
+def build_map(image, depth, config: LocalizationConfig = LocalizationConfig(), *,
+              network: Optional[Callable] = None) -> Map:
     """The map of one reference panorama.
 
     Args:
       image: (H, W, 3) reference image in [0, 1]; depth: (H, W) its range map (predicted, or
         ground truth), at the same resolution (upsample a predicted depth first:
         ``synthesis.resize_panorama``). H × W must be a multiple of the map size.
+      network: for ``config.retrieval == "network"``, the descriptor function of
+        ``retrieval.make_network_descriptor`` (ignored for the thumbnail).
 
     Returns:
-      A :class:`Map`; its N_t·N_r views are synthesized and described in one jit call.
+      A :class:`Map`; its N_t·N_r views are synthesized (and, for the thumbnail, described)
+      in one jit call; network descriptors are computed ``map_batch_size`` views at a time.
     """
     image, depth = jnp.asarray(image, jnp.float32), jnp.asarray(depth, jnp.float32)
     if image.ndim != 3 or image.shape[-1] != 3 or depth.shape != image.shape[:2]:
@@ -137,10 +159,21 @@ def build_map(image, depth, config: LocalizationConfig = LocalizationConfig()) -
     low_image = synthesis.area_downsample(image, factor)
     low_depth = downsample_depth(depth, factor)
     rotations, translations = synthesis.grid_poses(config.grid_extent, config.grid_size, config.num_yaws)
-    descriptors = _descriptors(low_image, low_depth, jnp.asarray(rotations), jnp.asarray(translations),
-                               thumb=(config.thumb_height, config.thumb_width),
-                               batch_size=min(config.map_batch_size, len(rotations)), max_depth=config.max_depth)
-    return Map(image, depth, rotations, translations, descriptors, config.num_yaws)
+    batch = min(config.map_batch_size, len(rotations))
+    poses = (jnp.asarray(rotations), jnp.asarray(translations))
+    if config.retrieval == "thumbnail":
+        thumb = (config.thumb_height, config.thumb_width)
+        describe = functools.partial(retrieval.thumbnail_descriptor, height=thumb[0], width=thumb[1])
+        descriptors = _descriptors(low_image, low_depth, *poses, thumb=thumb, batch_size=batch,
+                                   max_depth=config.max_depth)
+    else:
+        if network is None or not callable(network):
+            raise ValueError('build_map: LocalizationConfig.retrieval = "network" needs '
+                             "network=retrieval.make_network_descriptor(model, variables)")
+        describe = network
+        views = _views(low_image, low_depth, *poses, batch_size=batch, max_depth=config.max_depth)
+        descriptors = jnp.concatenate([describe(views[i:i + batch]) for i in range(0, len(views), batch)])
+    return Map(image, depth, rotations, translations, descriptors, config.num_yaws, describe)
 
 
 def _lift(xy: np.ndarray, depth: np.ndarray, valid: np.ndarray, rotation: np.ndarray, translation: np.ndarray):
@@ -156,6 +189,24 @@ def _lift(xy: np.ndarray, depth: np.ndarray, valid: np.ndarray, rotation: np.nda
     return (rays * d[:, None]) @ rotation.T + translation, ok
 
 
+def retrieve(query, world: Map, config: LocalizationConfig = LocalizationConfig(), *, k: Optional[int] = None):
+    """Global retrieval alone: the indices (≤ k,) of the best map views for a query, best first.
+
+    The query (H, W, 3), the map reference's size, is area-averaged to the map size and
+    described as the map's views were (``world.describe``); each of the ``k`` (default
+    ``config.top_k``) best translations comes with its best-aligned yaw
+    (``retrieval.top_translations``).
+    """
+    query = jnp.asarray(query, jnp.float32)
+    if query.shape != tuple(world.image.shape):
+        raise ValueError(f"retrieve: query must be {tuple(world.image.shape)} like the map's reference, got {query.shape}")
+    factor = _factor(*query.shape[:2], config.map_height, config.map_width)
+    q_desc = world.describe(synthesis.area_downsample(query, factor)[None])[0]
+    scores, shifts = retrieval.yaw_correlation(q_desc, world.descriptors)
+    return retrieval.top_translations(np.asarray(scores), np.asarray(shifts), world.num_yaws,
+                                      config.top_k if k is None else k)
+
+
 def localize(query, world: Map, config: LocalizationConfig = LocalizationConfig(), *, seed: int = 0) -> Localization:
     """Localize one query panorama (H, W, 3) against a map (same H × W as the map's reference).
 
@@ -167,9 +218,7 @@ def localize(query, world: Map, config: LocalizationConfig = LocalizationConfig(
     if query.shape != tuple(world.image.shape):
         raise ValueError(f"localize: query must be {tuple(world.image.shape)} like the map's reference, got {query.shape}")
     height, width = query.shape[:2]
-    q_desc = retrieval.thumbnail_descriptor(query, config.thumb_height, config.thumb_width)
-    scores, shifts = retrieval.yaw_correlation(q_desc, world.descriptors)
-    candidates = retrieval.top_translations(np.asarray(scores), np.asarray(shifts), world.num_yaws, config.top_k)
+    candidates = retrieve(query, world, config)
     views, depths, valid = synthesis.synthesize_views(world.image, world.depth, jnp.asarray(world.rotations[candidates]),
                                                       jnp.asarray(world.translations[candidates]), fill_holes=True,
                                                       max_depth=config.max_depth)

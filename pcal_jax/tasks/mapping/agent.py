@@ -32,7 +32,7 @@ from pcal_jax.tasks.mapping import truth
 from pcal_jax.tasks.mapping.grid import grid_for_bounds
 
 __all__ = ["ACTIONS", "AgentConfig", "Trajectory", "heading", "move", "CollisionChecker", "odometry_poses",
-           "tour_path", "follow"]
+           "odometry_step", "open_point", "tour_path", "follow"]
 
 ACTIONS = ("forward", "left", "right")
 FORWARD, LEFT, RIGHT = range(3)
@@ -120,18 +120,25 @@ def odometry_poses(poses: np.ndarray, actions: np.ndarray, config: AgentConfig, 
     poses = np.asarray(poses, np.float64)
     out = [poses[0].copy()]
     for t in range(len(poses) - 1):
-        # The true motion in the agent's frame at t (forward, left, turn).
-        d = poses[t + 1, :2] - poses[t, :2]
-        f, l_dir = heading(poses[t, 2]), heading(poses[t, 2] + np.pi / 2)
-        along, across, turn = d @ f, d @ l_dir, _wrap(poses[t + 1, 2] - poses[t, 2])
-        if actions[t] == FORWARD:
-            along += rng.normal(0.0, config.forward_sigma[0])
-            across += rng.normal(0.0, config.forward_sigma[1])
-        turn += rng.normal(0.0, np.radians(config.yaw_sigma_deg))
-        prev = out[-1]
-        step = along * heading(prev[2]) + across * heading(prev[2] + np.pi / 2)
-        out.append(np.array([prev[0] + step[0], prev[1] + step[1], _wrap(prev[2] + turn)]))
+        out.append(odometry_step(out[-1], poses[t], poses[t + 1], int(actions[t]), config, rng))
     return np.stack(out)
+
+
+def odometry_step(previous: np.ndarray, before: np.ndarray, after: np.ndarray, action: int, config: AgentConfig,
+                  rng: np.random.Generator) -> np.ndarray:
+    """One step of :func:`odometry_poses`: the odometry pose (3,) after the true move
+    ``before`` -> ``after`` (3,) by ``action``, from the previous odometry pose (3,), drawing its
+    noise from ``rng`` (two normals for a forward move, then one for the turn)."""
+    # The true motion in the agent's frame (forward, left, turn).
+    d = np.asarray(after[:2], np.float64) - before[:2]
+    along, across = d @ heading(before[2]), d @ heading(before[2] + np.pi / 2)
+    turn = _wrap(after[2] - before[2])
+    if action == FORWARD:
+        along += rng.normal(0.0, config.forward_sigma[0])
+        across += rng.normal(0.0, config.forward_sigma[1])
+    turn += rng.normal(0.0, np.radians(config.yaw_sigma_deg))
+    step = along * heading(previous[2]) + across * heading(previous[2] + np.pi / 2)
+    return np.array([previous[0] + step[0], previous[1] + step[1], _wrap(previous[2] + turn)])
 
 
 def _room_order(num_rooms: int, door_rooms: np.ndarray, start: int = 0) -> List[int]:
@@ -153,6 +160,36 @@ def _room_order(num_rooms: int, door_rooms: np.ndarray, start: int = 0) -> List[
     return walk
 
 
+def _open_cells(rooms: np.ndarray, checker: CollisionChecker, cell: float, margin: float):
+    """The true clearance (m) from the obstacle footprint on a grid of ``cell`` over the rooms
+    (R, 4), and each room's most open cell: (GridSpec, clearance (nx, ny), [(i, j)] * R)."""
+    shapely = truth._shapely()
+    lo, hi = rooms[:, :2].min(axis=0), rooms[:, 2:].max(axis=0)
+    spec = grid_for_bounds(lo, hi, cell, margin=2 * cell)
+    centres = spec.centres()
+    blocked = np.asarray(shapely.contains_xy(checker.obstacles, centres[..., 0], centres[..., 1]), bool)
+    clearance = ndimage.distance_transform_edt(~blocked) * cell
+    ok = clearance > checker.config.radius + margin
+    goals = []
+    for r in rooms:
+        inside = ok & (centres[..., 0] > r[0]) & (centres[..., 0] < r[2]) & (centres[..., 1] > r[1]) & (centres[..., 1] < r[3])
+        if not inside.any():
+            raise ValueError(f"room {r.tolist()} has no cell with clearance > radius + margin = "
+                             f"{checker.config.radius + margin:.2f} m")
+        goals.append(np.unravel_index(np.argmax(np.where(inside, clearance, -1.0)), spec.shape))
+    return spec, clearance, goals
+
+
+def open_point(rooms: np.ndarray, checker: CollisionChecker, room: int = 0, *, cell: float = 0.05,
+               margin: float = 0.12) -> np.ndarray:
+    """The most open point (2,) of room ``room`` of ``rooms`` (R, 4) on the true free space:
+    where :func:`tour_path` starts its tour, and where an exploring agent is spawned."""
+    if not 0 <= room < len(rooms):
+        raise ValueError(f"open_point: room {room} is not among the {len(rooms)} rooms")
+    spec, _, goals = _open_cells(rooms, checker, cell, margin)
+    return spec.centres()[goals[room]]
+
+
 def tour_path(rooms: np.ndarray, door_rooms: np.ndarray, checker: CollisionChecker, *, cell: float = 0.05,
               margin: float = 0.12) -> np.ndarray:
     """A collision-free tour (N, 2) of every room's most open point, in depth-first order.
@@ -163,23 +200,10 @@ def tour_path(rooms: np.ndarray, door_rooms: np.ndarray, checker: CollisionCheck
     """
     from skimage.graph import MCP_Geometric  # lazy: skimage.graph pulls in scipy.sparse.csgraph, only needed here
 
-    shapely = truth._shapely()
-    lo, hi = rooms[:, :2].min(axis=0), rooms[:, 2:].max(axis=0)
-    spec = grid_for_bounds(lo, hi, cell, margin=2 * cell)
+    spec, clearance, goals = _open_cells(rooms, checker, cell, margin)
     centres = spec.centres()
-    blocked = np.asarray(shapely.contains_xy(checker.obstacles, centres[..., 0], centres[..., 1]), bool)
-    in_rooms = np.zeros(spec.shape, bool)
-    for r in rooms:
-        in_rooms |= (centres[..., 0] > r[0]) & (centres[..., 0] < r[2]) & (centres[..., 1] > r[1]) & (centres[..., 1] < r[3])
-    clearance = ndimage.distance_transform_edt(~blocked) * cell
     ok = clearance > checker.config.radius + margin
     costs = np.where(ok, 1.0 + 2.0 * np.maximum(0.0, 0.6 - clearance), np.inf)
-    goals = []
-    for r in rooms:
-        inside = ok & (centres[..., 0] > r[0]) & (centres[..., 0] < r[2]) & (centres[..., 1] > r[1]) & (centres[..., 1] < r[3])
-        if not inside.any():
-            raise ValueError(f"tour_path: room {r.tolist()} has no cell with clearance > radius + margin")
-        goals.append(np.unravel_index(np.argmax(np.where(inside, clearance, -1.0)), spec.shape))
     order = _room_order(len(rooms), door_rooms)
     cells: List[Tuple[int, int]] = [goals[order[0]]]
     for a, b in zip(order[:-1], order[1:]):
