@@ -109,15 +109,14 @@ def _smoke() -> SweepConfig:
 
 
 def _default() -> SweepConfig:
-    # The paper's protocol on the embedded benchmark at 64x128. Six fields depart from the
+    # The paper's protocol on the embedded benchmark at 64x128. Four fields depart from the
     # official config, each chosen on held-out validation scenes (`--validation`, another data
     # seed), never on reported cells (docs/decisions.md has the numbers and commands).
     return SweepConfig(
         preset="default", data="default", model="default", pretrain_preset="default",
         adapt=AdaptConfig(
-            # 1e-4 (official 1e-5): a scene here has 6 panoramas, and a handful of Adam steps
-            # at 1e-5 moves the network by almost nothing.
-            learning_rate=1e-4,
+            # The official 1e-5 (decisions 1, 29: 1e-4 won on the first benchmark, not on this one).
+            learning_rate=1e-5,
             # One image per step (official: 4 samples of the augmented set). A step still holds
             # 1 + N_aug samples; B = 4 images would give N / 4 steps per scene of N images.
             batch_size=1,
@@ -132,9 +131,9 @@ def _default() -> SweepConfig:
             ),
             geometry=ChamferNormalOptions(
                 num_points=1024, chunk=512,
-                # Chamfer/normal divided by the clouds' mean squared range (official: metres,
-                # which reward shrinking every depth).
-                scale_invariant=True,
+                # Metric Chamfer/normal, the official form (decisions 3, 29: the scale-invariant
+                # losses won on the first benchmark, not on this one).
+                scale_invariant=False,
             ),
         ),
     )
