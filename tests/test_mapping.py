@@ -380,3 +380,19 @@ def test_an_exploration_resumed_from_its_prefix_is_the_same_episode(exploring):
         np.testing.assert_array_equal(getattr(resumed.trajectory, name), getattr(episode.trajectory, name))
     np.testing.assert_array_equal(resumed.predicted, episode.predicted)
     assert not np.array_equal(episode.trajectory.odometry, episode.trajectory.poses)  # odometry is noisy
+
+
+@pytest.mark.parametrize("make, message", [
+    (lambda: mapping.AgentConfig(radius=0.0), r"AgentConfig\.radius must be a positive .*got 0\.0"),
+    (lambda: mapping.AgentConfig(substeps=2.5), r"AgentConfig\.substeps must be a positive integer .*got 2\.5"),
+    (lambda: mapping.AgentConfig(forward_sigma=(0.01, -0.1)), r"AgentConfig\.forward_sigma\[1\] must be .*>= 0"),
+    (lambda: mapping.MapperConfig(max_range=float("nan")), r"MapperConfig\.max_range"),
+    (lambda: mapping.MapperConfig(height_bins=True), r"MapperConfig\.height_bins must be a positive integer"),
+    (lambda: mapping.MapperConfig(free_logodds=0.0), r"MapperConfig\.free_logodds must be .*< 0.*got 0\.0"),
+    (lambda: mapping.ExploreConfig(reach="far"), r"ExploreConfig\.reach .*got 'far'"),
+    (lambda: mapping.ExploreConfig(margin=-0.01), r"ExploreConfig\.margin must be .*>= 0"),
+    (lambda: mapping.ExploreConfig(replan_every=0), r"ExploreConfig\.replan_every must be a positive integer"),
+])
+def test_mapping_configs_name_the_bad_field(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()

@@ -28,6 +28,7 @@ from typing import List, NamedTuple, Tuple
 import numpy as np
 from scipy import ndimage
 
+from pcal_jax import validate
 from pcal_jax.tasks.mapping import truth
 from pcal_jax.tasks.mapping.grid import grid_for_bounds
 
@@ -53,13 +54,13 @@ class AgentConfig:
     yaw_sigma_deg: float = 0.3
 
     def __post_init__(self):
+        """Types and ranges of every checked field (``validate``): InvalidValue naming it."""
         for name in ("forward", "turn_deg", "radius"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"AgentConfig.{name} must be > 0, got {getattr(self, name)}")
-        if self.substeps < 1:
-            raise ValueError(f"AgentConfig.substeps must be >= 1, got {self.substeps}")
-        if min(self.forward_sigma) < 0 or self.yaw_sigma_deg < 0:
-            raise ValueError("AgentConfig noise sigmas must be >= 0")
+            validate.number(f"AgentConfig.{name}", getattr(self, name), positive=True)
+        validate.number("AgentConfig.substeps", self.substeps, integer=True, positive=True)
+        for i, sigma in enumerate(self.forward_sigma):
+            validate.number(f"AgentConfig.forward_sigma[{i}]", sigma, low=0)
+        validate.number("AgentConfig.yaw_sigma_deg", self.yaw_sigma_deg, low=0)
 
 
 class Trajectory(NamedTuple):

@@ -53,6 +53,7 @@ import jax.numpy as jnp
 import numpy as np
 from scipy import ndimage
 
+from pcal_jax import validate
 from pcal_jax.data.render import render_panorama
 from pcal_jax.tasks.mapping import occupancy
 from pcal_jax.tasks.mapping.agent import (
@@ -106,16 +107,13 @@ class ExploreConfig:
     stuck_cost: float = 20.0
 
     def __post_init__(self):
+        """Types and ranges of every field (``validate``): InvalidValue naming the field and value."""
         for name in ("unknown_cost", "lookahead", "reach", "bump_length", "stuck_cost"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"ExploreConfig.{name} must be > 0, got {getattr(self, name)}")
+            validate.number(f"ExploreConfig.{name}", getattr(self, name), positive=True)
         for name in ("margin", "wall_distance", "wall_weight"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"ExploreConfig.{name} must be >= 0, got {getattr(self, name)}")
+            validate.number(f"ExploreConfig.{name}", getattr(self, name), low=0)
         for name in ("min_frontier", "replan_every"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"ExploreConfig.{name} must be a positive int, got {value!r}")
+            validate.number(f"ExploreConfig.{name}", getattr(self, name), integer=True, positive=True)
 
 
 def _check_image(image, name: str) -> np.ndarray:

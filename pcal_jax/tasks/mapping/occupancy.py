@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from pcal_jax import sphere
+from pcal_jax import sphere, validate
 from pcal_jax.tasks.mapping.grid import GridSpec
 
 Array = jax.Array
@@ -75,12 +75,9 @@ class MapperConfig:
             raise ValueError(f"MapperConfig needs 0 <= obstacle_low < obstacle_high, got "
                              f"{self.obstacle_low}, {self.obstacle_high}")
         for name in ("camera_height", "max_range", "ray_step", "hit_logodds", "clamp"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"MapperConfig.{name} must be > 0, got {getattr(self, name)}")
-        if isinstance(self.height_bins, bool) or not isinstance(self.height_bins, int) or self.height_bins < 1:
-            raise ValueError(f"MapperConfig.height_bins must be a positive int, got {self.height_bins!r}")
-        if not self.free_logodds < 0:
-            raise ValueError(f"MapperConfig.free_logodds must be < 0, got {self.free_logodds}")
+            validate.number(f"MapperConfig.{name}", getattr(self, name), positive=True)
+        validate.number("MapperConfig.height_bins", self.height_bins, integer=True, positive=True)
+        validate.number("MapperConfig.free_logodds", self.free_logodds, high=0, high_open=True)
 
     @property
     def num_samples(self) -> int:
