@@ -258,8 +258,14 @@ MEMORY_OPTIMIZED_SCHEDULER = {"xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_MEMO
 # XLA:CPU (jaxlib 0.10) hands convolutions and the elementwise ops around them to YNNPACK
 # fusions by default. For training programs (a forward and its backward) XLA's own kernels are
 # faster from a few images up (about 2x for the paper-preset UNet; BENCHMARKS.md, the `ynn`
-# blocks). Evaluation (``make_predict``) keeps XLA's defaults: its cost is a small share of a sweep.
-CPU_TRAINING_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+# blocks). LLVM at -O2 instead of XLA's -O3 compiles a step about 10 % faster at the same step
+# time: the convolutions are library calls either way, only the fused elementwise kernels are
+# code-generated (default preset, ours / tent / photometric: compile 0.90 / 0.90 / 0.88 x, step
+# 1.01 / 1.00 / 1.03 x; `python -m experiments.bench --sections compile`, docs/decisions.md 31).
+# Level 0 would miscompile chained bilinear sampling on this jaxlib (tests/conftest.py). XLA's
+# fusion emitters stay on: off, the steps run 12-17 % slower (the tests turn them off, where run
+# time is nothing). Evaluation (``make_predict``) keeps XLA's defaults: a small share of a sweep.
+CPU_TRAINING_COMPILER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "", "xla_backend_optimization_level": 2}
 
 
 def step_compiler_options(extra: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:

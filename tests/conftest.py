@@ -9,21 +9,29 @@ Speed is measured by ``experiments.bench``, never here.
 these shapes never win back (ours' step at 16×32: 24 s → 15 s to compile, the same loss to
 the last digit; ``BENCHMARKS.md``, "Test suite").
 
-Not ``--xla_backend_optimization_level=0``: it miscompiles chained bilinear sampling on this
-jaxlib (errors up to 0.85 on a [0, 1] image, caught by the pseudo-label and photometric tests).
+``--xla_backend_optimization_level=2`` (LLVM's -O2, not -O3): ours' smoke step compiles in
+15 s instead of 25 s, the same loss to the last digit (``pcal_jax.adapt`` compiles its steps
+so everywhere). Not level 0: it miscompiles chained bilinear sampling on this jaxlib (errors up
+to 0.85 on a [0, 1] image, caught by the pseudo-label and photometric tests).
+
+``PCAL_JAX_CACHE``: the experiments' own compilation cache (``experiments.enable_compilation_cache``,
+called by every ``main`` and inherited by the sweeps the tests start as subprocesses) is the
+tests' cache too, so a step compiled by one test is not compiled again by an experiment.
 """
 
 import os
 from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
-os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false")
+os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false "
+                                   "--xla_backend_optimization_level=2")
 # The native kernels (pcal_jax.native) build into the repo's cache, not ~/.cache.
 os.environ.setdefault("PCAL_NATIVE_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "native"))
 
 import jax  # noqa: E402  (after the environment above)
 
 _CACHE = Path(__file__).resolve().parents[1] / ".cache" / "jax-tests"
+os.environ.setdefault("PCAL_JAX_CACHE", str(_CACHE))
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 

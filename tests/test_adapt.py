@@ -9,15 +9,17 @@ import pytest
 
 import analytic
 from pcal_jax import adapt, metrics, model as model_lib
-from pcal_jax.config import AdaptConfig
-from pcal_jax.losses import ChamferNormalOptions
+from experiments.configs import get_config
+from pcal_jax.data import DATA_PRESETS
 from pcal_jax.methods import METHODS, get_method
 from pcal_jax.protocols import PROTOCOLS, run_protocol
-from pcal_jax.views import ViewConfig
 
-H, W, B = 16, 32, 2
-CONFIG = AdaptConfig(views=ViewConfig(num_views=2, per_loss=False), geometry=ChamferNormalOptions(num_points=64, chunk=64),
-                     batch_size=B, learning_rate=1e-3)
+# The smoke sweep's image size and step config (its learning rate aside: data, not part of the
+# program), so the steps compiled here are the programs the sweep, ablation and notebook tests
+# find in the persistent compilation cache (tests/conftest.py) instead of compiling them again.
+H, W, B = DATA_PRESETS["smoke"].height, DATA_PRESETS["smoke"].width, 2
+CONFIG = get_config("smoke").adapt.replace(learning_rate=1e-3)
+assert CONFIG.batch_size == B
 
 
 def build(method, model, variables, config, **options):
@@ -60,6 +62,11 @@ def _leaves_with_paths(tree):
     return {jax.tree_util.keystr(p): np.asarray(v) for p, v in jax.tree_util.tree_leaves_with_path(tree)}
 
 
+def inputs_of(method, batch):
+    """What the protocols give ``method``'s step: the images, their weights and what it requires."""
+    return {k: v for k, v in batch.items() if k in ("images", "weights") + tuple(method.requires)}
+
+
 def _changed(before, after):
     a, b = _leaves_with_paths(before), _leaves_with_paths(after)
     return {k for k in a if not np.array_equal(a[k], b[k])}
@@ -69,6 +76,7 @@ def _changed(before, after):
 def test_step_runs_jitted_without_retrace_and_updates_only_what_it_may(setup, name):
     model, variables, batch = setup
     method = get_method(name)
+    batch = inputs_of(method, batch)
     state0, step = build(method, model, variables, CONFIG)
     state1, logs = step(state0, batch, jax.random.PRNGKey(1))
     state2, logs2 = step(state1, batch, jax.random.PRNGKey(2))
@@ -235,10 +243,11 @@ def test_learning_rate_and_loss_weights_are_data_of_one_program(setup):
     model, variables, batch = setup
     key = jax.random.PRNGKey(4)
     texts, deltas = [], {}
+    gt_batch = inputs_of(get_method("gt_training"), batch)
     for lr in (1e-3, 3e-3):
         state0, step = build(get_method("gt_training"), model, variables, CONFIG.replace(learning_rate=lr))
-        texts.append(step.lower(state0, batch, key).as_text())
-        state1, _ = step(state0, batch, key)
+        texts.append(step.lower(state0, gt_batch, key).as_text())
+        state1, _ = step(state0, gt_batch, key)
         deltas[lr] = jax.tree_util.tree_map(lambda a, b: np.asarray(b, np.float64) - np.asarray(a, np.float64),
                                             state0.params, state1.params)
         assert float(state1.opt_state.inner_states["train"].inner_state.hyperparams["learning_rate"]) == pytest.approx(lr)
@@ -255,8 +264,8 @@ def test_learning_rate_and_loss_weights_are_data_of_one_program(setup):
         state0, step = build(method, model, variables, CONFIG)
         assert {k: float(v) for k, v in state0.hyperparams.items()} == dict(
             zip(("stretch_weight", "chamfer_weight", "normal_weight"), weights))
-        lowered.append(step.lower(state0, batch, key).as_text())
-        losses_seen.append(float(step(state0, batch, key)[1]["loss"]))
+        lowered.append(step.lower(state0, inputs_of(method, batch), key).as_text())
+        losses_seen.append(float(step(state0, inputs_of(method, batch), key)[1]["loss"]))
     assert lowered[0] == lowered[1]
     assert losses_seen[0] > 0.0 and losses_seen[1] == 0.0
 
@@ -266,8 +275,9 @@ def test_bn_stats_momentum_is_the_share_of_the_new_statistics(setup):
     model, variables, batch = setup
     moved = {}
     for share in (0.0, 1.0):
-        state0, step = build(get_method("bn_stats", {"momentum": share}), model, variables, CONFIG)
-        moved[share] = step(state0, batch, jax.random.PRNGKey(0))[0].batch_stats
+        method = get_method("bn_stats", {"momentum": share})
+        state0, step = build(method, model, variables, CONFIG)
+        moved[share] = step(state0, inputs_of(method, batch), jax.random.PRNGKey(0))[0].batch_stats
     assert not _changed(variables["batch_stats"], moved[0.0])
     # Flax's own train-mode statistics with momentum 0 are exactly the batch statistics.
     _, flax_new = model.apply(variables, batch["images"], train=True, mutable=["batch_stats"])

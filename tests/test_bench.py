@@ -505,3 +505,16 @@ def test_adapt_study_runs_the_online_protocol():
     batch = lib.knobs(presets.bench_presets()["smoke"].adapt).batch_size
     assert row["steps"] == -(-row["images"] // batch) and row["skipped"] == 0
     assert np.isfinite(row["mae"]) and np.isfinite(row["mae_before"]) and row["mae"] != row["mae_before"]
+
+
+def test_compile_section_compiles_one_lowering_under_each_variant():
+    # no_adaptation: a step without floating-point work, so every variant gives the same output.
+    result = step.task_compile({"preset": "smoke", "method": "no_adaptation", "repeats": 1})
+    names = [name for name, _ in step.COMPILE_VARIANTS]
+    assert list(result["compile_s"]) == names and list(result["step_s"]) == names
+    assert result["options"]["project"] == lib.step_compiler_options()
+    for name, changes in step.COMPILE_VARIANTS:
+        assert result["options"][name] == {**lib.step_compiler_options(), **changes}
+    assert result["rel_diff"] == 0.0
+    text = step.render_compile([result], presets.bench_presets()["smoke"])
+    assert "| no_adaptation |" in text and "compile, O3" in text and "`xla_backend_optimization_level=3`" in text

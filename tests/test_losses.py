@@ -249,12 +249,13 @@ def test_scale_invariant_geometry_does_not_reward_shrinking_noisy_predictions(mo
                                           options=options(num_points=512, scale_invariant=scale_invariant))
         return c + n
 
-    d_plain = jax.jit(jax.grad(lambda s: total(s, False)))(1.0)
-    d_normed = jax.jit(jax.grad(lambda s: total(s, True)))(1.0)
+    # One program per form (s is traced): the value at s = 0.7 reuses the one that gave s = 1.
+    value_and_slope = jax.jit(jax.value_and_grad(total), static_argnums=1)
+    _, d_plain = value_and_slope(1.0, False)
+    normed_at_1, d_normed = value_and_slope(1.0, True)
     assert float(d_plain) > 0.01, float(d_plain)
     assert abs(float(d_normed)) < 1e-3 * float(d_plain), (float(d_normed), float(d_plain))
-    np.testing.assert_allclose(float(jax.jit(lambda: total(0.7, True))()), float(jax.jit(lambda: total(1.0, True))()),
-                               rtol=1e-4)
+    np.testing.assert_allclose(float(value_and_slope(0.7, True)[0]), float(normed_at_1), rtol=1e-4)
 
 
 def test_n_views_at_once_are_each_view_alone(moved_room):

@@ -5,7 +5,7 @@ Examples::
     python -m experiments.bench                                   # default preset, default sections
     python -m experiments.bench --preset paper                    # 256×512, full-width UNet (slow)
     python -m experiments.bench --sections step --methods ours,flip
-    python -m experiments.bench --sections subsample,adapt,xla,torch,maxpool,ynn,remat   # opt-in studies
+    python -m experiments.bench --sections compile,subsample,adapt,xla,torch,maxpool,ynn,remat   # opt-in studies
     python -m experiments.bench --preset paper --sections step \\
         --xla-flags=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED
 
@@ -27,6 +27,8 @@ Sections (``--sections``, comma-separated; ``all`` = every one):
   *required network work* and the overhead ratio step / required. For ``ours`` also the
   stretch branch taken and not taken, and where the time goes (an XLA profile attributed
   to source files through the HLO's stack frames).
+* ``compile`` — per method: the step compiled with the project's options, with LLVM at XLA's
+  -O3 instead of -O2, and without XLA's fusion emitters: compile seconds and step time of each.
 * ``knn`` — KD-free kNN (brute force, and the tile-pruned search against whole panoramas)
   and Chamfer + normal cost vs points per cloud (1 k … 16 k).
 * ``scaling`` — ``ours`` step time vs batch size and vs N_aug (with a linear fit).

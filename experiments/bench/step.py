@@ -19,9 +19,11 @@ from experiments.bench.inputs import (BRANCH_BIAS, network_functions, network_va
 from experiments.bench.presets import (augmented_samples, required_work, task_config, task_preset,
                                        task_repeats)
 from experiments.bench.profile import profile_breakdown
-from experiments.bench.render import WORK_LABEL, errors, fmt_mb, fmt_s, speedup, succeeded, table, work_text
+from experiments.bench.render import (WORK_LABEL, errors, fmt_mb, fmt_s, options_text, speedup, succeeded, table,
+                                      work_text)
 from experiments.bench.runner import Section
-from experiments.bench.timing import (block, compare_outputs, compile_jitted, device_peak_mb, median, peak_rss_mb,
+from experiments.bench.timing import (block, compare_outputs, compile_jitted, compile_lowered, device_peak_mb,
+                                      interleaved_ab, median, peak_rss_mb,
                                       release_freed_heap, reset_peak_rss, running_peak_rss_mb, step_options, timed,
                                       xla_memory)
 from pcal_jax import metrics
@@ -216,7 +218,37 @@ def task_adapt(task: Mapping[str, Any]) -> Dict[str, Any]:
             "images": int(len(split.images)), "network": source, "data": f"target split of data preset {data_name!r}"}
 
 
-TASKS = {"step": task_step, "devices": task_devices, "adapt": task_adapt}
+def task_compile(task: Mapping[str, Any]) -> Dict[str, Any]:
+    """A method's step from one lowering compiled with each of ``COMPILE_VARIANTS``: compile
+    seconds each, then the compiled steps timed alternately (XLA options change compile time
+    and the kernels, not the program)."""
+    preset = task_preset(task)
+    config = task_config(preset, task)
+    method = lib.get_method(task["method"])
+    model = make_model(preset.model)
+    height, width = model.config.resolution
+    batch = step_batch(method, lib.knobs(config).batch_size, height, width)
+    adapter = lib.make_adapter(method, model, config, compiler_options={})  # the options go to compile()
+    state = adapter.init(network_variables(model, depth_bias=BRANCH_BIAS["none"]))
+    key = jax.random.PRNGKey(0)
+    lowered = adapter.step.lower(state, batch, key)
+    project = step_options(preset.step_compiler_options)
+    compiled, compile_s, options = {}, {}, {}
+    for name, changes in COMPILE_VARIANTS:
+        options[name] = {**project, **changes}
+        start = time.perf_counter()
+        compiled[name] = compile_lowered(lowered, options[name])
+        compile_s[name] = time.perf_counter() - start
+    row = interleaved_ab(compiled, (state, batch, key), task_repeats(task, preset))
+    return {"method": method.name, "compile_s": compile_s, "options": options,
+            "step_s": {name: row[f"{name}_s"] for name in compiled}, "rel_diff": row["rel_diff"]}
+
+
+# (name, changes to the project's step options); the first is the reference of the ratios.
+COMPILE_VARIANTS = (("O3", {"xla_backend_optimization_level": 3}), ("project", {}),
+                    ("no fusion emitters", {"xla_cpu_use_fusion_emitters": False}))
+
+TASKS = {"step": task_step, "devices": task_devices, "adapt": task_adapt, "compile": task_compile}
 
 # ------------------------------------------------------------------------------ plans
 
@@ -256,6 +288,10 @@ def plan_devices(preset, methods, base):
     return [({**base, "kind": "devices", "devices": d, "method": m, "overrides": {"batch_size": b}},
              {"XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={d}").strip()})
             for m in ("ours", "gt_training") for d in preset.devices]
+
+
+def plan_compile(preset, methods, base):
+    return [({**base, "kind": "compile", "method": m}, {}) for m in methods]
 
 
 def plan_adapt(preset, methods, base):
@@ -398,8 +434,29 @@ def render_adapt(results, preset) -> str:
     return note + table(["M", "MAE before", "MAE adapted", "change", "steps", "skipped", "wall"], rows) + errors(results)
 
 
+def render_compile(results, preset) -> str:
+    ok = succeeded(results)
+    names = [name for name, _ in COMPILE_VARIANTS]
+    ref = names[0]
+    rows = [[r["method"]] + [f"{r['compile_s'][n]:.1f} s" + ("" if n == ref else f" ({r['compile_s'][n] / r['compile_s'][ref]:.2f}×)")
+                             for n in names]
+            + [fmt_s(r["step_s"][n]) + ("" if n == ref else f" ({r['step_s'][n] / r['step_s'][ref]:.2f}×)") for n in names]
+            + [f"{r['rel_diff']:.1e}"] for r in ok]
+    text = ""
+    if ok:
+        text = (f"Each method's step lowered once and compiled with the project's step options "
+                f"{options_text(ok[0]['options']['project'], '(none)')} and with one of them changed: "
+                + "; ".join(f"{n}: {', '.join(f'`{k}={v}`' for k, v in c.items()) or 'as is'}" for n, c in COMPILE_VARIANTS)
+                + ". Compile seconds of each, then the steps timed alternately (medians); ratios against "
+                f"{ref}. Difference: max |Δ| of the outputs / max |output| (ours' discrete choices amplify "
+                f"last-bit differences of other kernels).\n\n")
+    return text + table(["method"] + [f"compile, {n}" for n in names] + [f"step, {n}" for n in names]
+                        + ["difference"], rows) + errors(results)
+
+
 STUDIES = {
     "step": Section("adapt_step per method, the network alone, overhead", plan_step, render_step),
+    "compile": Section("compile time and step time under XLA options", plan_compile, render_compile),
     "scaling": Section("scaling with batch size and N_aug", plan_scaling, render_scaling),
     "devices": Section("data-parallel scaling (jax.sharding)", plan_devices, render_devices),
     "adapt": Section("adapted MAE vs M", plan_adapt, render_adapt),
