@@ -128,6 +128,18 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     return out
 
 
+def _plain_step(method, preset, config, *, compiler_options=None):
+    """(adapter, state, batch, key) of ``method``'s step at the preset's network and size: random
+    weights biased so ours' stretch branch is not taken (``BRANCH_BIAS["none"]``), a rendered
+    target batch, key 0. ``compiler_options``: ``make_adapter``'s (None: the project's)."""
+    model = make_model(preset.model)
+    height, width = model.config.resolution
+    batch = step_batch(method, lib.knobs(config).batch_size, height, width)
+    adapter = lib.make_adapter(method, model, config, compiler_options=compiler_options)
+    state = adapter.init(network_variables(model, depth_bias=BRANCH_BIAS["none"]))
+    return adapter, state, batch, jax.random.PRNGKey(0)
+
+
 def task_devices(task: Mapping[str, Any]) -> Dict[str, Any]:
     """A method's step on one device vs data-parallel over D devices (batch axis sharded)."""
     preset = task_preset(task)
@@ -140,12 +152,7 @@ def task_devices(task: Mapping[str, Any]) -> Dict[str, Any]:
     if knobs.batch_size % d:
         raise ValueError(f"batch {knobs.batch_size} is not divisible by {d} devices")
     method = lib.get_method(task.get("method", "ours"))
-    model = make_model(preset.model)
-    height, width = model.config.resolution
-    batch = step_batch(method, knobs.batch_size, height, width)
-    adapter = lib.make_adapter(method, model, config)
-    state = adapter.init(network_variables(model, depth_bias=BRANCH_BIAS["none"]))
-    key = jax.random.PRNGKey(0)
+    adapter, state, batch, key = _plain_step(method, preset, config)
     repeats = task_repeats(task, preset)
 
     single = jax.device_put((state, batch, key), devices[0])
@@ -225,12 +232,8 @@ def task_compile(task: Mapping[str, Any]) -> Dict[str, Any]:
     preset = task_preset(task)
     config = task_config(preset, task)
     method = lib.get_method(task["method"])
-    model = make_model(preset.model)
-    height, width = model.config.resolution
-    batch = step_batch(method, lib.knobs(config).batch_size, height, width)
-    adapter = lib.make_adapter(method, model, config, compiler_options={})  # the options go to compile()
-    state = adapter.init(network_variables(model, depth_bias=BRANCH_BIAS["none"]))
-    key = jax.random.PRNGKey(0)
+    # Options {}: each variant's options go to compile() of the one lowering instead.
+    adapter, state, batch, key = _plain_step(method, preset, config, compiler_options={})
     lowered = adapter.step.lower(state, batch, key)
     project = step_options(preset.step_compiler_options)
     compiled, compile_s, options = {}, {}, {}
@@ -438,10 +441,12 @@ def render_compile(results, preset) -> str:
     ok = succeeded(results)
     names = [name for name, _ in COMPILE_VARIANTS]
     ref = names[0]
-    rows = [[r["method"]] + [f"{r['compile_s'][n]:.1f} s" + ("" if n == ref else f" ({r['compile_s'][n] / r['compile_s'][ref]:.2f}×)")
-                             for n in names]
-            + [fmt_s(r["step_s"][n]) + ("" if n == ref else f" ({r['step_s'][n] / r['step_s'][ref]:.2f}×)") for n in names]
-            + [f"{r['rel_diff']:.1e}"] for r in ok]
+
+    def cells(seconds, fmt):  # each variant's figure, the others with their ratio to the reference
+        return [fmt(seconds[n]) + ("" if n == ref else f" ({seconds[n] / seconds[ref]:.2f}×)") for n in names]
+
+    rows = [[r["method"], *cells(r["compile_s"], lambda x: f"{x:.1f} s"), *cells(r["step_s"], fmt_s),
+             f"{r['rel_diff']:.1e}"] for r in ok]
     text = ""
     if ok:
         text = (f"Each method's step lowered once and compiled with the project's step options "
