@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Tuple
 
-from pcal_jax.config import AdaptConfig
+from pcal_jax.config import AdaptConfig, stable_identity
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.methods import METHODS
 from pcal_jax.protocols import PROTOCOLS
@@ -76,7 +76,11 @@ class SweepConfig:
         return dataclasses.replace(self, **changes)
 
     def to_dict(self) -> dict:
-        return dataclasses.asdict(self)
+        """The config as written to ``config.json`` and hashed (``stable_identity``: fields added
+        since, at the value earlier runs had, are left out, so their folders stay valid)."""
+        fields = dataclasses.asdict(self)
+        fields["adapt"] = stable_identity(fields["adapt"])
+        return fields
 
 
 def _reject_repeats(field: str, items: Tuple) -> None:

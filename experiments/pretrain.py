@@ -53,7 +53,8 @@ from tqdm.auto import tqdm
 from experiments import REPO_ROOT, enable_compilation_cache
 from pcal_jax import checkpoint as ckpt_lib
 from pcal_jax import io, sphere
-from pcal_jax.adapt import step_compiler_options
+from pcal_jax.adapt import apply_network, step_compiler_options
+from pcal_jax.config import NETWORK_DTYPES, stable_identity
 from pcal_jax.data import DATA_PRESETS, load_splits, source_data_hash
 from pcal_jax.data.real import load_real_dataset
 from pcal_jax.metrics import aggregate, batch_depth_metrics, format_table
@@ -97,6 +98,8 @@ class TrainConfig:
       eval_batch_size: images per evaluation call.
       seed: initialisation, batch order and augmentation.
       shift_seed: seed of the shifts' randomness in the final table.
+      network_dtype: ``"float32"`` or ``"bfloat16"`` (mixed precision, the adaptation step's
+        ``AdaptConfig.network_dtype``: float32 weights, optimiser and loss).
     """
 
     model: str = "default"
@@ -118,8 +121,12 @@ class TrainConfig:
     eval_batch_size: int = 16
     seed: int = 0
     shift_seed: int = 0
+    network_dtype: str = "float32"
 
     def __post_init__(self):
+        if self.network_dtype not in NETWORK_DTYPES:
+            raise ValueError(f"TrainConfig.network_dtype must be one of {', '.join(map(repr, NETWORK_DTYPES))}, "
+                             f"got {self.network_dtype!r}")
         if self.model not in MODEL_PRESETS:
             raise ValueError(f"TrainConfig.model must be one of {sorted(MODEL_PRESETS)}, got {self.model!r}")
         if self.loss not in ("l1", "berhu"):
@@ -249,8 +256,8 @@ def _train_step_fn(model_config: ModelConfig, config: TrainConfig):
             batch_images = jnp.where(apply[:, None, None, None], jittered, batch_images)
 
         def loss_fn(params):
-            pred, updates = model.apply({"params": params, "batch_stats": state.batch_stats}, batch_images,
-                                        train=True, mutable=["batch_stats"])
+            pred, updates = apply_network(model, {"params": params, "batch_stats": state.batch_stats}, batch_images,
+                                          dtype=config.network_dtype, train=True, mutable=["batch_stats"])
             return depth_loss(pred, batch_depths, kind=config.loss), updates["batch_stats"]
 
         (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
@@ -323,7 +330,8 @@ def _batch_indices(n: int, batch_size: int, seed: int, step: int) -> np.ndarray:
 
 
 def _train_config_hash(config: TrainConfig) -> str:
-    return io.config_hash(dataclasses.asdict(config))
+    # stable_identity: network_dtype at float32 hashes as before it existed (the shipped network).
+    return io.config_hash(stable_identity(dataclasses.asdict(config)))
 
 
 def _read_history(path: Path, up_to_step: int) -> List[dict]:

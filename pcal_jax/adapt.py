@@ -33,6 +33,7 @@ Array = jax.Array
 __all__ = [
     "AdaptState",
     "Adapter",
+    "apply_network",
     "make_adapter",
     "make_optimizer",
     "make_predict",
@@ -141,17 +142,38 @@ def make_predict(model) -> Callable:
     return predict
 
 
-def _make_forward(model, remat: bool) -> Callable:
-    """``forward(params, batch_stats, images, *, train, features) -> (output, batch_stats)``."""
+def _cast_floats(tree: Any, dtype) -> Any:
+    return jax.tree_util.tree_map(lambda a: a.astype(dtype) if jnp.issubdtype(a.dtype, jnp.floating) else a, tree)
+
+
+def apply_network(model, variables: Mapping[str, Any], images: Array, *, dtype: str = "float32", **kwargs) -> Any:
+    """``model.apply(variables, images, **kwargs)`` computed in ``dtype`` (``AdaptConfig.network_dtype``).
+
+    ``"bfloat16"``: the network runs on bfloat16 copies of ``variables`` and ``images``; every
+    floating-point output (predictions, features, new BatchNorm statistics) comes back float32,
+    and a gradient reaches the float32 ``variables`` through the casts. ``"float32"``: exactly
+    ``model.apply``. Shared by the adaptation step and pretraining.
+    """
+    low = jnp.dtype(dtype)
+    if low == jnp.float32:
+        return model.apply(variables, images, **kwargs)
+    return _cast_floats(model.apply(_cast_floats(variables, low), images.astype(low), **kwargs), jnp.float32)
+
+
+def _make_forward(model, remat: bool, dtype: str = "float32") -> Callable:
+    """``forward(params, batch_stats, images, *, train, features) -> (output, batch_stats)``.
+
+    ``dtype``: ``apply_network``'s (``AdaptConfig.network_dtype``).
+    """
 
     def forward(params, batch_stats, images, *, train, features=False):
         def apply(params, batch_stats, images):
             variables = {"params": params, "batch_stats": batch_stats}
             if train:
-                out, new_vars = model.apply(variables, images, train=True, return_features=features,
-                                            mutable=["batch_stats"])
+                out, new_vars = apply_network(model, variables, images, dtype=dtype, train=True,
+                                              return_features=features, mutable=["batch_stats"])
                 return out, new_vars["batch_stats"]
-            return model.apply(variables, images, train=False, return_features=features), batch_stats
+            return apply_network(model, variables, images, dtype=dtype, train=False, return_features=features), batch_stats
 
         if remat:
             apply = jax.checkpoint(apply, policy=jax.checkpoint_policies.dots_saveable)
@@ -180,7 +202,7 @@ def make_adapter(method: Method, model, config: AdaptConfig, *,
     """
     if not isinstance(config, AdaptConfig):
         raise TypeError(f"config must be a pcal_jax.config.AdaptConfig, got {type(config).__name__}")
-    forward = _make_forward(model, config.remat_network)
+    forward = _make_forward(model, config.remat_network, config.network_dtype)
     train_mode = method.bn_mode == "train"
 
     def init(variables: Mapping[str, Any]) -> AdaptState:

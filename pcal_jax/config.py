@@ -22,7 +22,20 @@ from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.stretch import SceneSizeRule
 from pcal_jax.views import ViewConfig
 
-__all__ = ["AdaptConfig", "override", "flat_fields"]
+__all__ = ["AdaptConfig", "NETWORK_DTYPES", "override", "flat_fields", "stable_identity"]
+
+
+NETWORK_DTYPES = ("float32", "bfloat16")
+
+# Fields added after results were first recorded, with the value every earlier run had. A config
+# at that value hashes as it did before the field existed (``stable_identity``), so earlier
+# sweeps and the shipped source network stay valid; any other value is part of the identity.
+LATER_FIELDS = {"network_dtype": "float32"}
+
+
+def stable_identity(fields: Mapping[str, Any]) -> dict:
+    """``fields`` (a config as a dict) without the ``LATER_FIELDS`` that hold their old value."""
+    return {k: v for k, v in fields.items() if not (k in LATER_FIELDS and v == LATER_FIELDS[k])}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -36,6 +49,11 @@ class AdaptConfig:
     views, geometry, scene_size: see ``ViewConfig``, ``ChamferNormalOptions``, ``SceneSizeRule``.
     remat_network: memory, not maths: recompute the network's elementwise activations in the
       backward pass (``jax.checkpoint``, convolution outputs saved). Same values, less memory.
+    network_dtype: what the network computes in during a step: ``"float32"`` (the official
+      code), or ``"bfloat16"``, mixed precision: parameters, BatchNorm statistics, optimiser
+      state, gradients and every loss stay float32; the network's inputs and weights are cast to
+      bfloat16 inside the step and its outputs back to float32 (for bf16 matrix units: AMX,
+      tensor cores). Evaluation (``adapt.make_predict``) stays float32.
     """
 
     learning_rate: float = 1e-5
@@ -46,6 +64,7 @@ class AdaptConfig:
     geometry: ChamferNormalOptions = ChamferNormalOptions()
     scene_size: SceneSizeRule = SceneSizeRule()
     remat_network: bool = False
+    network_dtype: str = "float32"
 
     def __post_init__(self):
         """Types and ranges of every field (``validate``): InvalidValue naming the field and value."""
@@ -54,6 +73,9 @@ class AdaptConfig:
         validate.number("AdaptConfig.batch_size", self.batch_size, integer=True, positive=True)
         validate.number("AdaptConfig.epochs", self.epochs, integer=True, positive=True)
         validate.flag("AdaptConfig.remat_network", self.remat_network)
+        if self.network_dtype not in NETWORK_DTYPES:
+            raise validate.InvalidValue(f"AdaptConfig.network_dtype must be one of {', '.join(map(repr, NETWORK_DTYPES))}, "
+                                        f"got {self.network_dtype!r}")
         for name, kind in (("views", ViewConfig), ("geometry", ChamferNormalOptions), ("scene_size", SceneSizeRule)):
             if not isinstance(getattr(self, name), kind):
                 raise TypeError(f"AdaptConfig.{name} must be a {kind.__name__}, got {getattr(self, name)!r}")

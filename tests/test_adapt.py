@@ -9,6 +9,7 @@ import pytest
 
 import analytic
 from pcal_jax import adapt, metrics, model as model_lib
+from experiments.bench.lib import first_moments
 from experiments.configs import get_config
 from pcal_jax.data import DATA_PRESETS
 from pcal_jax.methods import METHODS, get_method
@@ -210,6 +211,37 @@ def test_rematerialised_network_gives_the_same_update(setup):
     for a, b in zip(jax.tree_util.tree_leaves(out[False].params), jax.tree_util.tree_leaves(out[True].params)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
     assert _changed(variables["params"], out[True].params)  # the step did update
+
+
+def test_mixed_precision_step_computes_the_network_in_bfloat16_and_keeps_float32_state(setup):
+    """network_dtype="bfloat16": the network's convolutions run in bfloat16 (read off the
+    program, so the option is not a no-op), while parameters, statistics, optimiser state and
+    loss stay float32; the loss and the update are the float32 step's to bfloat16 precision.
+
+    gt_training: the cheapest step that differentiates through the network (every method's
+    network apply is the same function, ``adapt.apply_network``)."""
+    model, variables, batch = setup
+    method = get_method("gt_training")
+    batch = inputs_of(method, batch)
+    key = jax.random.PRNGKey(5)
+    out = {}
+    for dtype in ("float32", "bfloat16"):
+        state0, step = build(method, model, variables, CONFIG.replace(network_dtype=dtype))
+        text = step.lower(state0, batch, key).as_text()
+        convs = [line for line in text.splitlines() if "stablehlo.convolution" in line]
+        assert convs and all(("bf16" in line) == (dtype == "bfloat16") for line in convs), dtype
+        state, logs = step(state0, batch, key)
+        state, _ = step(state, batch, key)
+        assert step._cache_size() == 1, "the second call retraced"
+        out[dtype] = (state0, state, logs)
+    _, mixed, logs = out["bfloat16"]
+    for leaf in jax.tree_util.tree_leaves((mixed.params, mixed.batch_stats, mixed.opt_state)):
+        assert not jnp.issubdtype(leaf.dtype, jnp.floating) or leaf.dtype == jnp.float32, leaf.dtype
+    assert logs["loss"].dtype == jnp.float32
+    np.testing.assert_allclose(float(logs["loss"]), float(out["float32"][2]["loss"]), rtol=3e-2)
+    # Adam's first moments after two steps: the gradients' direction, to bfloat16 precision.
+    a, b = (np.concatenate([np.ravel(m) for m in first_moments(out[d][1])]) for d in ("float32", "bfloat16"))
+    assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.98
 
 
 def _objective_logs(method, model, variables, batch, config, key):

@@ -30,6 +30,7 @@ OFFICIAL = {
     "scene_size.sigma": 0.8,               # k_list = [0.64, 0.8, 1, 1.25, 1.5625]
     "scene_size.log_depth": True,          # avg_log = log(depth).mean()
     "remat_network": None,                 # memory only
+    "network_dtype": "float32",            # the official code trains in float32
 }
 # Where the paper preset departs, on purpose, and why (docs/decisions.md).
 PAPER_DEPARTURES = {
@@ -100,3 +101,16 @@ def test_override_parses_and_validates_dotted_fields():
 def test_sweep_config_validates_its_names_and_seeds(change, message):
     with pytest.raises(ValueError, match=message):
         get_config("smoke").replace(**change)
+
+
+def test_a_field_added_later_keeps_earlier_hashes_at_its_old_value():
+    """config.json and the sweep's hash leave out network_dtype at float32 (the value of every run
+    before the field existed), so earlier result folders stay valid; bfloat16 is recorded."""
+    from pcal_jax import io
+
+    config = get_config("default")
+    fields = config.to_dict()
+    assert "network_dtype" not in fields["adapt"]
+    mixed = config.replace(adapt=config.adapt.replace(network_dtype="bfloat16"))
+    assert mixed.to_dict()["adapt"]["network_dtype"] == "bfloat16"
+    assert io.config_hash(mixed.to_dict()) != io.config_hash(fields)

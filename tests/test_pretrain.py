@@ -211,3 +211,12 @@ def test_retargeting_keeps_the_network_and_refreshes_its_table(tmp_path, monkeyp
     monkeypatch.setitem(P.DATA_PRESETS, "smoke", dataclasses.replace(smoke, views_per_scene=2))
     with pytest.raises(SystemExit, match="not trained on the current source"):
         P.refresh_table("smoke", path, progress=False)
+
+
+def test_the_shipped_network_matches_its_preset_after_later_fields():
+    """A field added to TrainConfig since the network was shipped (network_dtype) leaves the
+    shipped checkpoint current at the field's old value, and makes it stale at any other."""
+    meta = ckpt_lib.read_metadata(ckpt_lib.assets_dir() / "source_default.msgpack")
+    config = P.PRETRAIN_PRESETS["default"]
+    assert P._matches(meta, config)
+    assert not P._matches(meta, dataclasses.replace(config, network_dtype="bfloat16"))
