@@ -149,15 +149,32 @@ def _cast_floats(tree: Any, dtype) -> Any:
 def apply_network(model, variables: Mapping[str, Any], images: Array, *, dtype: str = "float32", **kwargs) -> Any:
     """``model.apply(variables, images, **kwargs)`` computed in ``dtype`` (``AdaptConfig.network_dtype``).
 
-    ``"bfloat16"``: the network runs on bfloat16 copies of ``variables`` and ``images``; every
-    floating-point output (predictions, features, new BatchNorm statistics) comes back float32,
-    and a gradient reaches the float32 ``variables`` through the casts. ``"float32"``: exactly
-    ``model.apply``. Shared by the adaptation step and pretraining.
+    ``"bfloat16"``: the network runs on bfloat16 copies of ``variables`` and ``images``; its
+    floating-point outputs (predictions, features) come back float32, and a gradient reaches the
+    float32 ``variables`` through the casts. A collection it updates (``mutable``: BatchNorm's
+    running statistics) comes back as its float32 value plus the change the bfloat16 pass made
+    to it, so a slow running average keeps float32 precision (rounding the statistics themselves
+    to bfloat16 would cost 2⁻⁸ of their size per step, as much as a 0.99-momentum update moves
+    them). ``"float32"``: exactly ``model.apply``. Shared by the adaptation step and pretraining.
     """
     low = jnp.dtype(dtype)
     if low == jnp.float32:
         return model.apply(variables, images, **kwargs)
-    return _cast_floats(model.apply(_cast_floats(variables, low), images.astype(low), **kwargs), jnp.float32)
+    low_variables = _cast_floats(variables, low)
+    result = model.apply(low_variables, images.astype(low), **kwargs)
+    if not kwargs.get("mutable"):
+        return _cast_floats(result, jnp.float32)
+    out, updated = result
+
+    def keep_precision(old, old_low, new):
+        if not jnp.issubdtype(old.dtype, jnp.floating):
+            return new
+        return old + (new.astype(old.dtype) - old_low.astype(old.dtype))
+
+    merged = {name: jax.tree_util.tree_map(keep_precision, variables[name], low_variables[name], collection)
+              if name in variables else _cast_floats(collection, jnp.float32)
+              for name, collection in updated.items()}
+    return _cast_floats(out, jnp.float32), merged
 
 
 def _make_forward(model, remat: bool, dtype: str = "float32") -> Callable:

@@ -244,6 +244,30 @@ def test_mixed_precision_step_computes_the_network_in_bfloat16_and_keeps_float32
     assert a @ b / (np.linalg.norm(a) * np.linalg.norm(b)) > 0.98
 
 
+def test_mixed_precision_running_statistics_keep_float32_precision(setup):
+    """apply_network in bfloat16, train mode: the new BatchNorm statistics are float32 and differ
+    from the float32 pass's by a small part of what the pass changed them by (0.027 here;
+    rounding the statistics to bfloat16 and back gives 0.066 on these values)."""
+    model, variables, batch = setup
+    rng = np.random.default_rng(0)
+
+    def draw(path, a):  # statistics that bfloat16 cannot hold exactly, as a trained network's
+        values = rng.uniform(0.5, 2.0, a.shape) if "var" in jax.tree_util.keystr(path) else rng.normal(0.3, 0.3, a.shape)
+        return jnp.asarray(values, jnp.float32)
+
+    old = jax.tree_util.tree_map_with_path(draw, variables["batch_stats"])
+    apply = jax.jit(lambda v, x, dtype: adapt.apply_network(model, v, x, dtype=dtype, train=True, mutable=["batch_stats"]),
+                    static_argnums=2)
+    v = {"params": variables["params"], "batch_stats": old}
+    (_, exact), (out, mixed) = (apply(v, batch["images"], d) for d in ("float32", "bfloat16"))
+    assert out.dtype == jnp.float32
+    worst = 0.0
+    for e, m, o in zip(*(jax.tree_util.tree_leaves(t["batch_stats"]) for t in (exact, mixed, {"batch_stats": old}))):
+        assert m.dtype == jnp.float32
+        worst = max(worst, float(jnp.max(jnp.abs(e - m)) / jnp.max(jnp.abs(e - o))))
+    assert worst < 0.045, worst
+
+
 def _objective_logs(method, model, variables, batch, config, key):
     """``method``'s objective alone (no gradient), jitted: (loss, logs)."""
     from pcal_jax.methods.base import LossInputs

@@ -344,14 +344,11 @@ def render_step(results: Sequence[Mapping[str, Any]], preset) -> str:
     text = (f"Batch B = {knobs.batch_size}, N_aug = {knobs.num_views}, M = {knobs.num_points} points per cloud, "
             f"kNN chunk {knobs.knn_chunk}; medians of {preset.repeats} calls after the first; network and step "
             f"timed interleaved in the same process. Samples per step: B·(1 + N_aug) for ours/tent/photometric, "
-            f"B otherwise. Peak RSS of the child process, before anything else runs in it: *stepping*, the "
-            f"high-water mark of the branch's first call of the compiled step, reset just before it, with the "
-            f"heap the compiler freed given back to the OS first (JAX runtime, program, inputs, XLA's buffers "
-            f"and the states made so far — one for the first row of a method, both for the second: what a "
-            f"sweep holds while it adapts; `bench.timing.reset_peak_rss`, `bench.timing.release_freed_heap`); *with "
-            f"compile*, the process's peak including the compiler's (paid once per program, and not at all "
-            f"when the persistent compilation cache has it); "
-            f"XLA temp: the step's temporary buffers as XLA's buffer assignment sizes them."
+            f"B otherwise. Peak RSS of the child process: *stepping*, the high-water mark of the branch's first "
+            f"call of the compiled step, reset just before it, the compiler's freed heap returned first (runtime, "
+            f"program, inputs, XLA's buffers and the states made so far, as a sweep holds them; "
+            f"`bench.timing.reset_peak_rss`); *with compile*, the peak including the compiler's (once per program); "
+            f"XLA temp: the step's temporary buffers by XLA's buffer assignment."
             + _networks_note(ok)
             + _options_note(ok) + "\n\n" + table(header, rows))
     nets = [r for r in ok if r.get("network_s")]
