@@ -1,8 +1,10 @@
 """``python -m experiments.localization``: map-free localization with calibrated depth (Table B.3).
 
 The rooms come from the benchmark's target domains (``pcal_jax.data.domains.TARGET_DOMAINS``):
-for each domain of the preset and each room seed, a layout drawn from the domain's mix for
-the split (``Domain.draw_layout``; ``scenes.make_scene`` in the domain's style), one reference
+for each domain of the preset and each room seed, a layout of the domain's mix for the split,
+as quotas over the preset's rooms (``Domain.allocate_layouts``, as the benchmark's splits: with
+2–3 rooms a random draw would let one room type take a domain; ``scenes.make_scene`` in the
+domain's style), one reference
 panorama and queries at known poses (random yaw) within δ = 1, 2, 3 m of it — the bands
 (0.25, 1], (1, 2], (2, 3] m of 3-D distance. Reference and queries stand where the domain's rig
 puts a camera (``domains.place_cameras`` as stations: its camera height range, one height per
@@ -69,7 +71,7 @@ from pcal_jax.tasks.localization import (LocalizationConfig, build_map, localize
                                          retrieval, retrieve)
 from pcal_jax.tasks.localization.pipeline import downsample_depth
 
-__all__ = ["LocalizationPreset", "PRESETS", "PAPER_ROWS", "plan_queries", "Room", "bootstrap_interval", "run",
+__all__ = ["LocalizationPreset", "PRESETS", "PAPER_ROWS", "plan_queries", "room_layouts", "Room", "bootstrap_interval", "run",
            "summarize", "markdown", "compare_retrieval", "main"]
 
 PAPER_CSV = Path(__file__).resolve().parent / "paper" / "other_tables.csv"
@@ -194,10 +196,18 @@ def _captured(rgb: np.ndarray, mask: Optional[str], rng: np.random.Generator) ->
     return apply_capture_mask(q, mask, rng).astype(np.float32) / np.float32(255.0)
 
 
+def room_layouts(preset: LocalizationPreset, domain: str) -> Dict[int, Tuple[str, str]]:
+    """``{room seed: (layout, size)}`` of a domain's rooms in ``preset``: the mix of its split as
+    quotas over the preset's rooms (``Domain.allocate_layouts``), in room-seed order."""
+    layouts = TARGET_DOMAINS[domain].allocate_layouts(preset.split, len(preset.scene_seeds))
+    return dict(zip(preset.scene_seeds, layouts))
+
+
 class Room:
     """One reference room of a target domain and its renders, shared by every method.
 
-    ``domain``: the ``domains.Domain``; ``layout``, ``size``: drawn from its mix for ``split``;
+    ``domain``: the ``domains.Domain``; ``layout``, ``size``: as given (``of_preset``: the room's
+    quota of the preset's rooms), or drawn from the mix for ``split`` when ``layout`` is None;
     ``reference`` (3,) and ``queries`` [(δ, position, yaw)] in the world frame; ``image``,
     ``depth``: the reference at the features' resolution (image masked as the rig's, depth
     whole); ``net_image``: the reference at the network's resolution, rendered as the
@@ -208,12 +218,14 @@ class Room:
 
     def __init__(self, domain: str, scene_seed: int, feature_size: Tuple[int, int], net_size: Tuple[int, int],
                  supersample: int, *, split: str = "target", distances: Sequence[int] = (1, 2, 3),
-                 per_distance: int = 10):
+                 per_distance: int = 10, layout: Optional[Tuple[str, str]] = None):
         if domain not in TARGET_DOMAINS:
             raise ValueError(f"Room: unknown domain {domain!r}; valid: {', '.join(TARGET_DOMAINS)}")
         self.domain, self.seed = TARGET_DOMAINS[domain], scene_seed
         rig = self.domain.rig
-        self.layout, self.size = self.domain.draw_layout(split, np.random.default_rng(_room_seed(domain, scene_seed, 0)))
+        if layout is None:
+            layout = self.domain.draw_layout(split, np.random.default_rng(_room_seed(domain, scene_seed, 0)))
+        self.layout, self.size = layout
         self.scene = make_scene(scene_seed, size=self.size, style=self.domain.style, layout=self.layout)
         # The rig's stations (its heights; one per room for a robot), whatever its path: the
         # queries are captures at known poses, not a trajectory.
@@ -246,8 +258,11 @@ class Room:
     @classmethod
     def of_preset(cls, preset: LocalizationPreset, domain: str, scene_seed: int, net_size: Tuple[int, int],
                   supersample: int) -> "Room":
+        if scene_seed not in preset.scene_seeds:
+            raise ValueError(f"Room.of_preset: room seed {scene_seed} is not one of the preset's {preset.scene_seeds}")
         return cls(domain, scene_seed, (preset.feature_height, preset.feature_width), net_size, supersample,
-                   split=preset.split, distances=preset.distances, per_distance=preset.queries_per_distance)
+                   split=preset.split, distances=preset.distances, per_distance=preset.queries_per_distance,
+                   layout=room_layouts(preset, domain)[scene_seed])
 
 
 # --------------------------------------------------------------------------- running
@@ -489,7 +504,7 @@ def markdown(records: Sequence[dict], preset: LocalizationPreset) -> str:
                      f"{TARGET_DOMAINS[d].rig.height[0]}–{TARGET_DOMAINS[d].rig.height[1]} m, "
                      f"mask {TARGET_DOMAINS[d].rig.mask}" for d in preset.domains)
     lines = [f"# Map-free localization (Table B.3), preset `{preset.name}`", "",
-             f"Rooms: {len(preset.scene_seeds)} per target domain ({rigs}), layouts drawn from the domain's "
+             f"Rooms: {len(preset.scene_seeds)} per target domain ({rigs}), layouts as quotas of the domain's "
              f"`{preset.split}` mix, one reference each; queries at random yaw in distance bands up to δ; features at "
              f"{preset.feature_height}×{preset.feature_width}; map N_t × N_r = {preset.grid_size ** 2} × {preset.num_yaws}; "
              f"retrieval `{preset.retrieval}`; N_aug = {preset.num_views}, {preset.adapt_epochs} adaptation step(s) on "
@@ -585,7 +600,8 @@ def run(preset: LocalizationPreset, out: Path, *, progress: bool = True, fresh: 
 
     out.mkdir(parents=True, exist_ok=True)
     units_path = out / "units.jsonl"
-    config_hash = io.config_hash(preset.to_dict())
+    # The rooms' layouts are quotas now (they were draws): units of the drawn rooms are refused.
+    config_hash = io.config_hash({**preset.to_dict(), "room_layouts": "quota"})
     if fresh and units_path.exists():
         units_path.unlink()
     done = read_cells(units_path)

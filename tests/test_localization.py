@@ -154,6 +154,19 @@ def test_retrieval_finds_the_view_and_its_yaw_shift():
     np.testing.assert_array_equal(best, [3])
 
 
+def test_a_presets_rooms_follow_the_domains_mix_as_quotas():
+    from experiments.localization import PRESETS, room_layouts
+
+    preset = PRESETS["default"]  # 3 rooms a domain
+    stanford = room_layouts(preset, "stanford")
+    assert list(stanford) == list(preset.scene_seeds)
+    # 62 % offices, 22 % hallways, ...: of 3 rooms two offices and a hallway, whatever the seeds.
+    assert sorted(stanford.values()) == [("corridor", "large"), ("room", "medium"), ("room", "medium")]
+    assert room_layouts(preset.replace(scene_seeds=(1000, 1001, 1002)), "stanford") == dict(
+        zip((1000, 1001, 1002), stanford.values()))
+    assert tuple(room_layouts(preset, "omniscenes").values()) == TARGET_DOMAINS["omniscenes"].allocate_layouts("target", 3)
+
+
 @pytest.fixture(scope="module")
 def domain_rooms():
     from experiments.localization import Room
