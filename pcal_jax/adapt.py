@@ -153,8 +153,8 @@ def apply_network(model, variables: Mapping[str, Any], images: Array, *, dtype: 
     floating-point outputs (predictions, features) come back float32, and a gradient reaches the
     float32 ``variables`` through the casts. A collection it updates (``mutable``: BatchNorm's
     running statistics) comes back as its float32 value plus the change the bfloat16 pass made
-    to it, so a slow running average keeps float32 precision (rounding the statistics themselves
-    to bfloat16 would cost 2⁻⁸ of their size per step, as much as a 0.99-momentum update moves
+    to it, so a running average keeps float32 precision (rounding the statistics themselves to
+    bfloat16 costs up to 2⁻⁸ of their size per step, comparable to what one momentum update moves
     them). ``"float32"``: exactly ``model.apply``. Shared by the adaptation step and pretraining.
     """
     low = jnp.dtype(dtype)
