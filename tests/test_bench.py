@@ -73,6 +73,18 @@ def test_render_step_computes_per_sample_and_overhead():
     assert cells[4] == "—" and cells[5] == "1.46 GB"  # no stepping peak measured; peak with compile
 
 
+def test_default_preset_times_ours_in_mixed_precision_beside_float32():
+    plan = step.plan_step(presets.bench_presets()["default"], ["ours"], {"preset": "default"})
+    dtypes = [lib.knobs(presets.task_config(presets.bench_presets()["default"], task)).network_dtype for task, _ in plan]
+    assert dtypes == ["float32", "bfloat16"]
+    result = {"method": "ours", "network_dtype": "bfloat16", "step_median_s": {"none": 2.0}, "samples": 8,
+              "compile_s": 30.0, "peak_rss_mb": 900.0, "xla_memory": {}, "required_work": {"none": ["fwdbwd@1"]},
+              "required_s": {"none": 1.6},
+              "logs": {"none": {"stretch_views": 0.0}}, "network_s": {"fwdbwd@1": 0.8}}
+    text = step.render_step([result], presets.bench_presets()["default"])
+    assert "| ours (stretch not taken, bfloat16) |" in text
+
+
 def test_running_peak_rss_forgets_what_came_before_the_reset():
     # The stepping peak must exclude the compiler's transient memory: after a reset the
     # kernel's high-water mark drops below a freed 300 MB buffer, and a new 100 MB buffer

@@ -9,6 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pcal_jax import checkpoint as ckpt_lib
+from pcal_jax.adapt import apply_network
 from pcal_jax.data import DATA_PRESETS, load_split, make_scene, render_panorama, sample_camera_positions, split_cache_path
 from pcal_jax.model import MODEL_PRESETS, init_variables, make_model
 
@@ -112,19 +113,12 @@ def network_functions(model, variables, *, dtype: str = "float32"):
 
     ``fwdbwd`` is the gradient of the summed prediction w.r.t. the parameters (eval-mode
     BatchNorm, as every method but bn_stats adapts); with ``dtype="bfloat16"`` parameters and
-    images are cast inside (the gradient comes back in float32).
+    images are cast inside, as ``AdaptConfig.network_dtype`` does (the gradient comes back in float32).
     """
     stats = variables["batch_stats"]
-    low = jnp.dtype(dtype)
 
-    def cast(tree):
-        return jax.tree_util.tree_map(lambda a: a.astype(low), tree)
-
-    def forward(params, images):
-        if low != jnp.float32:
-            out = model.apply({"params": cast(params), "batch_stats": cast(stats)}, images.astype(low), train=False)
-            return out.astype(jnp.float32)
-        return model.apply({"params": params, "batch_stats": stats}, images, train=False)
+    def forward(params, images):  # the step's own network apply (adapt.apply_network), in ``dtype``
+        return apply_network(model, {"params": params, "batch_stats": stats}, images, dtype=dtype, train=False)
 
     def forward_train(params, images):
         out, new = model.apply({"params": params, "batch_stats": stats}, images, train=True, mutable=["batch_stats"])

@@ -33,6 +33,7 @@ KNOB_FIELDS = {
     "max_translation": "views.max_translation",
     "views_per_loss": "views.per_loss",
     "learning_rate": "learning_rate",
+    "network_dtype": "network_dtype",
 }
 
 
@@ -49,6 +50,7 @@ class Knobs(NamedTuple):
     views_per_loss: bool
     pseudo_label_rotations: int
     learning_rate: float
+    network_dtype: str
 
 
 def _field(config, dotted: str):

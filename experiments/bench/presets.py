@@ -49,6 +49,8 @@ class BenchPreset:
     timeout_s: int
     step_compiler_options: Optional[Tuple[Tuple[str, str], ...]] = None
     per_loss_step: bool = False  # also time ours with a view per loss (views.per_loss), the official work
+    # Also time ours in mixed precision (network_dtype="bfloat16"), beside its network alone in bfloat16.
+    mixed_precision_step: bool = False
 
 
 def bench_presets() -> Dict[str, BenchPreset]:
@@ -64,7 +66,8 @@ def bench_presets() -> Dict[str, BenchPreset]:
                                knn_points=(1024, 2048, 4096, 8192, 16384), knn_clouds=10,
                                subsample_points=(256, 1024, 4096),
                                scaling_batches=(1, 2, 4), scaling_views=(2, 5, 10), devices=(1, 2),
-                               network_batches=(4, 40), torch_batches=(4, 40), timeout_s=1200),
+                               network_batches=(4, 40), torch_batches=(4, 40), timeout_s=1200,
+                               mixed_precision_step=True),
         "paper": BenchPreset("paper", "paper", paper_adapt, repeats=2, methods=("ours",),
                              knn_points=(1024, 4096, 16384), knn_clouds=4,
                              subsample_points=(1024, 4096, 16384),

@@ -64,6 +64,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
 
     compiled, compile_s = compile_jitted(adapter.step, states[branches[0]], batch, key)
     out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "views_per_loss": knobs.views_per_loss,
+                           "network_dtype": knobs.network_dtype,
                            "M": knobs.num_points,
                            "resolution": [height, width], "compile_s": compile_s, "compiler_options": options,
                            "xla_memory": xla_memory(compiled), "rss_after_setup_mb": rss_setup,
@@ -97,7 +98,8 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     unique = sorted({item for work in work_by_branch.values() for item in work})
     # The initial state's parameters, and its frozen reference's, are the first branch's variables.
     params = variables[branches[0]]["params"]
-    nets = network_functions(model, variables[branches[0]])
+    # In the step's dtype: a bfloat16 step's overhead is over its network alone in bfloat16.
+    nets = network_functions(model, variables[branches[0]], dtype=knobs.network_dtype)
     net_compiled, net_args = {}, {}
     rng = np.random.default_rng(0)
     for kind, nb in unique:
@@ -269,6 +271,9 @@ def plan_step(preset, methods, base):
             # The official step's work: each loss on its own view (beside the shared-view step).
             out.append(({**base, "kind": "step", "method": m, "branches": ["none", "stretch"],
                          "overrides": {"views_per_loss": True}}, {}))
+        if m == "ours" and preset.mixed_precision_step:
+            out.append(({**base, "kind": "step", "method": m, "branches": ["none", "stretch"],
+                         "overrides": {"network_dtype": "bfloat16"}}, {}))
     return out
 
 
@@ -328,7 +333,8 @@ def render_step(results: Sequence[Mapping[str, Any]], preset) -> str:
             req = r.get("required_s", {}).get(br) or 0.0
             stretch = r["logs"].get(br, {}).get("stretch_views")
             name = r["method"] + (f" (stretch {'taken' if stretch and stretch > 0 else 'not taken'}"
-                                  f"{', a view per loss' if r.get('views_per_loss') else ''})"
+                                  f"{', a view per loss' if r.get('views_per_loss') else ''}"
+                                  f"{', bfloat16' if r.get('network_dtype') == 'bfloat16' else ''})"
                                   if r["method"] in ("ours", "tent") else "")
             rows.append([
                 name, fmt_s(median_s), fmt_s(median_s / max(r["samples"], 1)), f"{r['compile_s']:.1f} s",
