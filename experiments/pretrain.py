@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 
 from experiments import REPO_ROOT, enable_compilation_cache
 from pcal_jax import checkpoint as ckpt_lib
-from pcal_jax import io, sphere
+from pcal_jax import io, sphere, validate
 from pcal_jax.adapt import apply_network, step_compiler_options
 from pcal_jax.config import NETWORK_DTYPES, stable_identity
 from pcal_jax.data import DATA_PRESETS, load_splits, source_data_hash
@@ -124,9 +124,7 @@ class TrainConfig:
     network_dtype: str = "float32"
 
     def __post_init__(self):
-        if self.network_dtype not in NETWORK_DTYPES:
-            raise ValueError(f"TrainConfig.network_dtype must be one of {', '.join(map(repr, NETWORK_DTYPES))}, "
-                             f"got {self.network_dtype!r}")
+        validate.one_of("TrainConfig.network_dtype", self.network_dtype, NETWORK_DTYPES)
         if self.model not in MODEL_PRESETS:
             raise ValueError(f"TrainConfig.model must be one of {sorted(MODEL_PRESETS)}, got {self.model!r}")
         if self.loss not in ("l1", "berhu"):

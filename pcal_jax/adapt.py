@@ -25,7 +25,8 @@ import jax
 import jax.numpy as jnp
 import optax
 
-from pcal_jax.config import AdaptConfig
+from pcal_jax import validate
+from pcal_jax.config import NETWORK_DTYPES, AdaptConfig
 from pcal_jax.methods import LossInputs, Method
 
 Array = jax.Array
@@ -157,7 +158,7 @@ def apply_network(model, variables: Mapping[str, Any], images: Array, *, dtype: 
     bfloat16 costs up to 2⁻⁸ of their size per step, comparable to what one momentum update moves
     them). ``"float32"``: exactly ``model.apply``. Shared by the adaptation step and pretraining.
     """
-    low = jnp.dtype(dtype)
+    low = jnp.dtype(validate.one_of("apply_network: dtype", dtype, NETWORK_DTYPES))
     if low == jnp.float32:
         return model.apply(variables, images, **kwargs)
     low_variables = _cast_floats(variables, low)

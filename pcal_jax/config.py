@@ -73,9 +73,7 @@ class AdaptConfig:
         validate.number("AdaptConfig.batch_size", self.batch_size, integer=True, positive=True)
         validate.number("AdaptConfig.epochs", self.epochs, integer=True, positive=True)
         validate.flag("AdaptConfig.remat_network", self.remat_network)
-        if self.network_dtype not in NETWORK_DTYPES:
-            raise validate.InvalidValue(f"AdaptConfig.network_dtype must be one of {', '.join(map(repr, NETWORK_DTYPES))}, "
-                                        f"got {self.network_dtype!r}")
+        validate.one_of("AdaptConfig.network_dtype", self.network_dtype, NETWORK_DTYPES)
         for name, kind in (("views", ViewConfig), ("geometry", ChamferNormalOptions), ("scene_size", SceneSizeRule)):
             if not isinstance(getattr(self, name), kind):
                 raise TypeError(f"AdaptConfig.{name} must be a {kind.__name__}, got {getattr(self, name)!r}")

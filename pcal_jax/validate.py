@@ -23,7 +23,7 @@ from typing import Any, Optional
 import jax
 import numpy as np
 
-__all__ = ["InvalidValue", "number", "flag", "seed"]
+__all__ = ["InvalidValue", "number", "flag", "seed", "one_of"]
 
 
 class InvalidValue(ValueError, TypeError):
@@ -99,6 +99,13 @@ def flag(label: str, value: Any) -> bool:
     if not _is_bool(value):
         raise InvalidValue(f"{label} must be True or False, got {value!r}")
     return bool(value)
+
+
+def one_of(label: str, value: Any, options: tuple) -> Any:
+    """``value`` if it is one of ``options``, else InvalidValue listing them (``repr`` of each)."""
+    if not any(value == option and type(value) is type(option) for option in options):
+        raise InvalidValue(f"{label} must be one of {', '.join(map(repr, options))}, got {value!r}")
+    return value
 
 
 def seed(label: str, value: Any) -> int:

@@ -15,7 +15,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments.pretrain import TrainConfig
 from pcal_jax import validate
+from pcal_jax.adapt import apply_network
 from pcal_jax.config import AdaptConfig, override
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.model import MODEL_PRESETS, ModelConfig
@@ -99,6 +101,8 @@ def test_a_traced_value_is_named_as_such_under_jit():
     (lambda: AdaptConfig(epochs=1.0), r"AdaptConfig\.epochs must be a positive integer .*got 1\.0"),
     (lambda: AdaptConfig(remat_network=1), r"AdaptConfig\.remat_network must be True or False, got 1"),
     (lambda: AdaptConfig(network_dtype="float16"), r"AdaptConfig\.network_dtype must be one of 'float32', 'bfloat16', got 'float16'"),
+    (lambda: TrainConfig(network_dtype="fp16"), r"TrainConfig\.network_dtype must be one of 'float32', 'bfloat16', got 'fp16'"),
+    (lambda: apply_network(None, {}, np.zeros((1, 16, 32, 3)), dtype="half"), r"apply_network: dtype must be one of 'float32', 'bfloat16', got 'half'"),
     (lambda: ViewConfig(splat_max_depth=0.0), r"ViewConfig\.splat_max_depth must be a positive .*got 0\.0"),
     (lambda: ViewConfig(max_translation=-0.1), r"ViewConfig\.max_translation must be a finite number >= 0, got -0\.1"),
     (lambda: ChamferNormalOptions(num_neighbors=2), r"ChamferNormalOptions\.num_neighbors must be an integer >= 3, got 2"),
