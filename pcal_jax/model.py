@@ -198,14 +198,25 @@ def _max_pool_3x3_fwd(x: Array):
 def _max_pool_3x3_bwd(x, grad):
     padded, pooled = _pool_3x3(x)
     height, width = pooled.shape[1:3]
-    taken = jnp.zeros(pooled.shape, bool)
-    grad_padded = jnp.zeros(padded.shape, grad.dtype)
-    for dy in range(3):  # row-major window order: the first maximum takes the gradient
-        for dx in range(3):
-            hit = (padded[:, dy:dy + height, dx:dx + width] == pooled) & ~taken
-            taken = taken | hit
-            grad_padded = grad_padded.at[:, dy:dy + height, dx:dx + width].add(jnp.where(hit, grad, 0.0))
-    return (grad_padded[:, 1:height + 1, 1:width + 1],)
+    taps = [(dy, dx) for dy in range(3) for dx in range(3)]  # row-major window order
+    # Which tap of each window holds its first maximum (that one takes the window's gradient).
+    first = jnp.full(pooled.shape, len(taps), jnp.int32)
+    for k in reversed(range(len(taps))):
+        dy, dx = taps[k]
+        first = jnp.where(padded[:, dy:dy + height, dx:dx + width] == pooled, k, first)
+    # Kept as one array: fused into the sum below, XLA would recompute it for every tap.
+    first = jax.lax.optimization_barrier(first)
+    # Input (a, b) is tap (dy, dx) of the window at (a + 1 − dy, b + 1 − dx): read both arrays
+    # shifted (padded by one window, which takes no gradient) and sum the nine shares in tap
+    # order. One elementwise pass; in-place slice updates would each copy the whole array.
+    pad = ((0, 0), (1, 1), (1, 1), (0, 0))
+    first, grad = jnp.pad(first, pad, constant_values=-1), jnp.pad(grad, pad)
+    total = None
+    for k, (dy, dx) in enumerate(taps):
+        window = (slice(None), slice(2 - dy, 2 - dy + height), slice(2 - dx, 2 - dx + width))
+        share = jnp.where(first[window] == k, grad[window], 0.0)
+        total = share if total is None else total + share
+    return (total,)
 
 
 max_pool_3x3.defvjp(_max_pool_3x3_fwd, _max_pool_3x3_bwd)
@@ -239,10 +250,13 @@ def antialiased_max_pool(x: Array) -> Array:
 def _upsample_axis_2x(x: Array, axis: int) -> Array:
     # PyTorch bilinear, align_corners=False, scale 2: output 2i samples source i − 1/4 and
     # 2i + 1 samples i + 1/4; source coordinates are clamped at the borders (edge replicate).
+    # The neighbours as shifted slices, not gathers: a gather's gradient is a scatter-add,
+    # which XLA:CPU runs element by element.
     n = x.shape[axis]
-    idx = jnp.arange(n)
-    prev = jnp.take(x, jnp.maximum(idx - 1, 0), axis=axis)
-    nxt = jnp.take(x, jnp.minimum(idx + 1, n - 1), axis=axis)
+    prev = jnp.concatenate([jax.lax.slice_in_dim(x, 0, 1, axis=axis), jax.lax.slice_in_dim(x, 0, n - 1, axis=axis)],
+                           axis=axis)
+    nxt = jnp.concatenate([jax.lax.slice_in_dim(x, 1, n, axis=axis), jax.lax.slice_in_dim(x, n - 1, n, axis=axis)],
+                          axis=axis)
     even = 0.75 * x + 0.25 * prev
     odd = 0.75 * x + 0.25 * nxt
     stacked = jnp.stack([even, odd], axis=axis + 1)
