@@ -41,6 +41,7 @@ __all__ = [
     "make_predict",
     "step_compiler_options",
     "traced_hyperparams",
+    "trainable_leaves",
     "MEMORY_OPTIMIZED_SCHEDULER",
 ]
 
@@ -135,10 +136,11 @@ def _all_finite(tree: Any) -> Array:
     return jnp.all(jnp.isfinite(flat))
 
 
-def _trainable_leaves(tree: Any, labels: Any) -> list:
-    """The leaves of ``tree`` (params-shaped) that ``labels`` (``_trainable_labels``) marks 'train'."""
-    return [leaf for leaf, label in zip(jax.tree_util.tree_leaves(tree), jax.tree_util.tree_leaves(labels))
-            if label == "train"]
+def trainable_leaves(tree: Any, updates: str) -> list:
+    """The leaves of ``tree`` (shaped like the network's params: the params, their gradients)
+    that a method with ``Method.updates == updates`` changes, in leaf order."""
+    labels = jax.tree_util.tree_leaves(_trainable_labels(tree, updates))
+    return [leaf for leaf, label in zip(jax.tree_util.tree_leaves(tree), labels) if label == "train"]
 
 
 def _keep_if(ok: Array, new: Any, old: Any) -> Any:
@@ -288,7 +290,7 @@ def make_adapter(method: Method, model, config: AdaptConfig, *,
         new_params = optax.apply_updates(state.params, updates)
         # Only what the method updates: the gradients of frozen leaves (tent's conv kernels) are
         # then never computed, XLA removes them.
-        ok = jnp.isfinite(loss) & _all_finite(_trainable_leaves(grads, _trainable_labels(state.params, method.updates)))
+        ok = jnp.isfinite(loss) & _all_finite(trainable_leaves(grads, method.updates))
         new_state = state._replace(
             params=_keep_if(ok, new_params, state.params),
             opt_state=_keep_if(ok, new_opt_state, state.opt_state),

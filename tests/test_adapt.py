@@ -1,10 +1,12 @@
 """Every method compiled into one step: runs under jit, no retrace, touches only what it may."""
 
 import dataclasses
+import re
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import analytic
@@ -376,3 +378,53 @@ def test_a_view_per_loss_gives_each_term_its_own_views(setup):
         normal.append(terms.normal[n:].mean())
     np.testing.assert_allclose(float(logs["chamfer"]), float(np.mean(chamfer)), rtol=1e-4)
     np.testing.assert_allclose(float(logs["normal"]), float(np.mean(normal)), rtol=1e-4)
+
+
+@pytest.mark.parametrize("updates", ["all", "bn_affine"])
+def test_the_optimiser_is_adam_per_leaf_on_one_flat_vector(setup, updates):
+    """``make_optimizer`` ravels what a method may update into one vector (a state of a few
+    arrays, not one per leaf: XLA:CPU compiles a kernel per leaf op), and its updates are those of
+    plain per-leaf Adam + L2 decay on the trainable leaves and exact zeros elsewhere."""
+    model, variables, _ = setup
+    params = variables["params"]
+    config = CONFIG.replace(weight_decay=1e-2)
+    optimizer = adapt.make_optimizer(updates, params, config)
+    state = optimizer.init(params)
+    assert len(jax.tree_util.tree_leaves(state)) <= 8 < len(jax.tree_util.tree_leaves(params))
+    labels = adapt._trainable_labels(params, updates)  # the per-leaf reference below
+    reference = optax.multi_transform(
+        {"train": optax.chain(optax.add_decayed_weights(1e-2), optax.adam(config.learning_rate)),
+         "freeze": optax.set_to_zero()}, labels)
+    ref_state = reference.init(params)
+    rng = np.random.default_rng(0)
+    current = params
+    for _ in range(3):  # moments and bias correction carried over steps
+        grads = jax.tree_util.tree_map(lambda p: jnp.asarray(rng.normal(size=p.shape), p.dtype), params)
+        ours, state = jax.jit(optimizer.update)(grads, state, current)
+        expected, ref_state = reference.update(grads, ref_state, current)
+        for (path, a), b, label in zip(jax.tree_util.tree_leaves_with_path(ours), jax.tree_util.tree_leaves(expected),
+                                       jax.tree_util.tree_leaves(labels)):
+            if label == "freeze":
+                assert not np.any(np.asarray(a)), jax.tree_util.keystr(path)
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * config.learning_rate,
+                                       err_msg=jax.tree_util.keystr(path))
+        current = optax.apply_updates(current, ours)
+
+
+def test_a_bn_affine_step_computes_no_kernel_gradient(setup):
+    """Tent updates BatchNorm's affine parameters only: its compiled step has the convolutions of
+    the forwards and of the input gradients, none of the kernel gradients that gt_training (which
+    updates everything) has, since the step's finiteness check reads only what it updates."""
+    model, variables, batch = setup
+
+    def kernel_gradient_convs(name):
+        method = get_method(name)
+        state, step = build(method, model, variables, CONFIG)
+        text = step.lower(state, inputs_of(method, batch), jax.random.PRNGKey(0)).compile().as_text()
+        # A kernel gradient's output has a kernel's dimensions (in whatever order XLA lays them out).
+        kernels = {tuple(sorted(np.shape(k))) for k in jax.tree_util.tree_leaves(variables["params"]) if np.ndim(k) == 4}
+        shapes = re.findall(r"= f32\[([\d,]+)\]\{[\d,]*\} convolution\(", text)
+        return sum(tuple(sorted(int(d) for d in s.split(","))) in kernels for s in shapes)
+
+    assert kernel_gradient_convs("gt_training") >= 5
+    assert kernel_gradient_convs("tent") == 0

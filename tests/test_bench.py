@@ -242,7 +242,9 @@ def test_required_work_is_what_the_step_computes(smoke_setup, name, per_loss):
     found = _first_layer_convs(jaxpr, {"fwd": [], "dw": []})
     work = presets.required_work(name, b, n, pseudo_label_rotations=knobs.pseudo_label_rotations)
     assert Counter(found["fwd"]) == Counter(nb for _, nb in work), (name, found, work)
-    assert Counter(found["dw"]) == Counter(nb for kind, nb in work if kind == "fwdbwd"), (name, found, work)
+    # Tent's traced step still holds its kernel gradients; XLA drops them, as nothing reads them
+    # (tests/test_adapt.py::test_a_bn_affine_step_computes_no_kernel_gradient checks the compiled program).
+    assert Counter(found["dw"]) == Counter(nb for kind, nb in work if kind in ("fwdbwd", "fwdbwd_bn")), (name, found, work)
     # Without the stretch branch (a batch of mid-sized scenes), what always runs.
     always = _first_layer_convs(jaxpr, {"fwd": [], "dw": []}, into_conds=False)
     work = presets.required_work(name, b, n, pseudo_label_rotations=knobs.pseudo_label_rotations, stretch_taken=False)

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from pcal_jax import checkpoint as ckpt_lib
-from pcal_jax.adapt import apply_network
+from pcal_jax.adapt import apply_network, trainable_leaves
 from pcal_jax.data import DATA_PRESETS, load_split, make_scene, render_panorama, sample_camera_positions, split_cache_path
 from pcal_jax.model import MODEL_PRESETS, init_variables, make_model
 
@@ -109,10 +109,11 @@ def target_images(model_preset: str, num: int) -> Tuple[np.ndarray, np.ndarray, 
 
 
 def network_functions(model, variables, *, dtype: str = "float32"):
-    """jit'd network evaluations keyed by kind: fwd / ref / fwd_train / fwdbwd (params, images) -> out.
+    """jit'd network evaluations keyed by kind: fwd / ref / fwd_train / fwdbwd / fwdbwd_bn (params, images) -> out.
 
     ``fwdbwd`` is the gradient of the summed prediction w.r.t. the parameters (eval-mode
-    BatchNorm, as every method but bn_stats adapts); with ``dtype="bfloat16"`` parameters and
+    BatchNorm, as every method but bn_stats adapts), ``fwdbwd_bn`` w.r.t. BatchNorm's affine
+    parameters only (what tent updates: a backward through every layer, no kernel gradient); with ``dtype="bfloat16"`` parameters and
     images are cast inside, as ``AdaptConfig.network_dtype`` does (the gradient comes back in float32).
     """
     stats = variables["batch_stats"]
@@ -125,5 +126,10 @@ def network_functions(model, variables, *, dtype: str = "float32"):
         return out, new
 
     grad = jax.grad(lambda p, x: jnp.sum(forward(p, x)))
+
+    def grad_bn_affine(params, images):  # only BatchNorm's scale and bias: XLA drops the kernel gradients
+        return trainable_leaves(grad(params, images), "bn_affine")
+
     fwd = jax.jit(forward)
-    return {"fwd": fwd, "ref": fwd, "fwd_train": jax.jit(forward_train), "fwdbwd": jax.jit(grad)}
+    return {"fwd": fwd, "ref": fwd, "fwd_train": jax.jit(forward_train), "fwdbwd": jax.jit(grad),
+            "fwdbwd_bn": jax.jit(grad_bn_affine)}

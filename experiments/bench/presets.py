@@ -94,7 +94,8 @@ def task_config(preset: BenchPreset, task):
 
 
 # Network work each method cannot avoid, per step: (kind, batch) with kind "fwdbwd" (forward
-# and backward w.r.t. the parameters), "fwd" (forward of the network being adapted, no
+# and backward w.r.t. the parameters), "fwdbwd_bn" (the same w.r.t. BatchNorm's affine
+# parameters only, tent's: no kernel gradients), "fwd" (forward of the network being adapted, no
 # gradient), "ref" (forward of the frozen reference network) or "fwd_train" (train-mode
 # BatchNorm forward). Read off methods.py: a forward whose output only feeds a
 # stop-gradient (targets, view synthesis) needs no backward; ours and tent differentiate
@@ -107,12 +108,13 @@ def required_work(method: str, b: int, n: int, *, pseudo_label_rotations: int = 
     stretch loss's reference forwards (``methods.ours_objective``'s cond).
     """
     if method in ("ours", "tent") and not stretch_taken:
-        return [("fwdbwd", b), ("fwdbwd", b * n)]
+        kind = "fwdbwd" if method == "ours" else "fwdbwd_bn"
+        return [(kind, b), (kind, b * n)]
     table = {
         "no_adaptation": [],
         "bn_stats": [("fwd_train", b)],
         "ours": [("fwdbwd", b), ("fwdbwd", b * n), ("ref", 2 * b)],
-        "tent": [("fwdbwd", b), ("fwdbwd", b * n), ("ref", 2 * b)],
+        "tent": [("fwdbwd_bn", b), ("fwdbwd_bn", b * n), ("ref", 2 * b)],
         "flip": [("fwdbwd", b), ("fwdbwd", b)],
         "mask": [("fwd", b), ("fwdbwd", b)],
         "photometric": [("fwd", b), ("fwdbwd", b * n)],

@@ -20,7 +20,8 @@ from experiments.bench.presets import SECTIONS
 BEGIN, END = "<!-- bench:begin -->", "<!-- bench:end -->"
 _BLOCK_RE = re.compile(r"<!-- bench:block (\S+) -->\n(.*?)<!-- bench:endblock -->\n?", re.S)
 
-WORK_LABEL = {"fwdbwd": "fwd+bwd", "fwd": "fwd", "ref": "ref fwd", "fwd_train": "train fwd"}
+WORK_LABEL = {"fwdbwd": "fwd+bwd", "fwdbwd_bn": "fwd+bwd of BN affine", "fwd": "fwd", "ref": "ref fwd",
+              "fwd_train": "train fwd"}
 
 
 def fmt_s(x: Optional[float]) -> str:
