@@ -90,6 +90,11 @@ def _adam_with_decay(learning_rate, weight_decay) -> optax.GradientTransformatio
 def make_optimizer(updates: str, params: Any, config: AdaptConfig) -> optax.GradientTransformation:
     """Adam + L2 weight decay on what ``updates`` allows; exact zeros elsewhere.
 
+    The trainable leaves are raveled into one vector for Adam (``optax.flatten``): the same
+    arithmetic per entry, and a state of a few arrays instead of a few per leaf, which XLA:CPU
+    would compile a kernel each for (docs/decisions.md 33). A method that updates nothing
+    through it (``updates`` "none" or "bn_stats") gets ``optax.set_to_zero()``.
+
     The learning rate and the decay are injected hyper-parameters (``optax.inject_hyperparams``):
     ``init`` stores ``config``'s values in the optimiser state and ``update`` reads them from
     there, so steps that differ only in them compile to one program (JAX's compilation cache
