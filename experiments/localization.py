@@ -130,11 +130,8 @@ class LocalizationPreset:
         if not self.domains or bad or len(set(self.domains)) != len(self.domains):
             raise ValueError(f"LocalizationPreset.domains must name distinct domains of {', '.join(TARGET_DOMAINS)}, "
                              f"got {self.domains!r}")
-        if self.split not in TARGET_SPLITS:
-            raise ValueError(f"LocalizationPreset.split must be one of {', '.join(TARGET_SPLITS)}, got {self.split!r}")
-        if self.retrieval not in retrieval.DESCRIPTORS:
-            raise ValueError(f"LocalizationPreset.retrieval must be one of {', '.join(retrieval.DESCRIPTORS)}, "
-                             f"got {self.retrieval!r}")
+        validate.one_of("LocalizationPreset.split", self.split, tuple(TARGET_SPLITS))
+        validate.one_of("LocalizationPreset.retrieval", self.retrieval, tuple(retrieval.DESCRIPTORS))
 
     def replace(self, **changes) -> "LocalizationPreset":
         return dataclasses.replace(self, **changes)

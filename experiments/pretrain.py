@@ -125,10 +125,8 @@ class TrainConfig:
 
     def __post_init__(self):
         validate.one_of("TrainConfig.network_dtype", self.network_dtype, NETWORK_DTYPES)
-        if self.model not in MODEL_PRESETS:
-            raise ValueError(f"TrainConfig.model must be one of {sorted(MODEL_PRESETS)}, got {self.model!r}")
-        if self.loss not in ("l1", "berhu"):
-            raise ValueError(f"TrainConfig.loss must be 'l1' or 'berhu', got {self.loss!r}")
+        validate.one_of("TrainConfig.model", self.model, tuple(sorted(MODEL_PRESETS)))
+        validate.one_of("TrainConfig.loss", self.loss, ("l1", "berhu"))
         for name in ("steps", "batch_size", "eval_every", "log_every", "eval_batch_size"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")

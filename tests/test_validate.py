@@ -19,9 +19,11 @@ from experiments.pretrain import TrainConfig
 from pcal_jax import validate
 from pcal_jax.adapt import apply_network
 from pcal_jax.config import AdaptConfig, override
+from pcal_jax.data.splits import DataConfig
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.model import MODEL_PRESETS, ModelConfig
 from pcal_jax.stretch import SceneSizeRule
+from pcal_jax.tasks.localization.pipeline import LocalizationConfig
 from pcal_jax.validate import InvalidValue
 from pcal_jax.views import ViewConfig
 
@@ -103,6 +105,10 @@ def test_a_traced_value_is_named_as_such_under_jit():
     (lambda: AdaptConfig(network_dtype="float16"), r"AdaptConfig\.network_dtype must be one of 'float32', 'bfloat16', got 'float16'"),
     (lambda: TrainConfig(network_dtype="fp16"), r"TrainConfig\.network_dtype must be one of 'float32', 'bfloat16', got 'fp16'"),
     (lambda: apply_network(None, {}, np.zeros((1, 16, 32, 3)), dtype="half"), r"apply_network: dtype must be one of 'float32', 'bfloat16', got 'half'"),
+    (lambda: TrainConfig(loss="mse"), r"TrainConfig\.loss must be one of 'l1', 'berhu', got 'mse'"),
+    (lambda: TrainConfig(model="giant"), r"TrainConfig\.model must be one of 'default', 'paper', 'smoke', got 'giant'"),
+    (lambda: DataConfig(source_style="baroque"), r"DataConfig\.source_style must be one of .*'source'.*, got 'baroque'"),
+    (lambda: LocalizationConfig(retrieval="vlad"), r"LocalizationConfig\.retrieval must be one of .*, got 'vlad'"),
     (lambda: ViewConfig(splat_max_depth=0.0), r"ViewConfig\.splat_max_depth must be a positive .*got 0\.0"),
     (lambda: ViewConfig(max_translation=-0.1), r"ViewConfig\.max_translation must be a finite number >= 0, got -0\.1"),
     (lambda: ChamferNormalOptions(num_neighbors=2), r"ChamferNormalOptions\.num_neighbors must be an integer >= 3, got 2"),

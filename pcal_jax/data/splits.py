@@ -100,8 +100,7 @@ class TargetSpec:
     views: Tuple[int, int]
 
     def __post_init__(self):
-        if self.domain not in TARGET_DOMAINS:
-            raise ValueError(f"TargetSpec.domain must be one of {sorted(TARGET_DOMAINS)}, got {self.domain!r}")
+        validate.one_of("TargetSpec.domain", self.domain, tuple(sorted(TARGET_DOMAINS)))
         for field, length in (("scenes", 3), ("views", 2)):
             value = getattr(self, field)
             if not isinstance(value, tuple) or len(value) != length:
@@ -155,9 +154,7 @@ class DataConfig:
                 raise ValueError(f"DataConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.views_per_scene < 1 or self.supersample < 1:
             raise ValueError("DataConfig views per scene and supersample must be >= 1")
-        if self.source_style not in STYLES and self.source_style not in STYLE_SAMPLERS:
-            raise ValueError(f"DataConfig.source_style must be one of {sorted(STYLES) + list(STYLE_SAMPLERS)}, "
-                             f"got {self.source_style!r}")
+        validate.one_of("DataConfig.source_style", self.source_style, tuple(sorted(STYLES)) + tuple(STYLE_SAMPLERS))
         if (not isinstance(self.targets, tuple) or not self.targets
                 or not all(isinstance(t, TargetSpec) for t in self.targets)):
             raise ValueError(f"DataConfig.targets must be a non-empty tuple of TargetSpec, got {self.targets!r}")

@@ -73,9 +73,7 @@ class LocalizationConfig:
             raise ValueError(f"LocalizationConfig: thumbnail {self.thumb_height}x{self.thumb_width} must divide the "
                              f"map size {self.map_height}x{self.map_width}")
         validate.number("LocalizationConfig.ratio", self.ratio, low=0, high=1, low_open=True)
-        if self.retrieval not in retrieval.DESCRIPTORS:
-            raise ValueError(f"LocalizationConfig.retrieval must be one of {', '.join(retrieval.DESCRIPTORS)}, "
-                             f"got {self.retrieval!r}")
+        validate.one_of("LocalizationConfig.retrieval", self.retrieval, tuple(retrieval.DESCRIPTORS))
 
 
 class Map(NamedTuple):
