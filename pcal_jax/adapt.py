@@ -29,6 +29,7 @@ from jax.flatten_util import ravel_pytree
 from pcal_jax import validate
 from pcal_jax.config import NETWORK_DTYPES, AdaptConfig
 from pcal_jax.methods import LossInputs, Method
+from pcal_jax.methods.base import UPDATES
 
 Array = jax.Array
 
@@ -144,6 +145,7 @@ def _all_finite(tree: Any) -> Array:
 def trainable_leaves(tree: Any, updates: str) -> list:
     """The leaves of ``tree`` (shaped like the network's params: the params, their gradients)
     that a method with ``Method.updates == updates`` changes, in leaf order."""
+    validate.one_of("trainable_leaves: updates", updates, UPDATES)
     labels = jax.tree_util.tree_leaves(_trainable_labels(tree, updates))
     return [leaf for leaf, label in zip(jax.tree_util.tree_leaves(tree), labels) if label == "train"]
 

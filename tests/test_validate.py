@@ -17,7 +17,7 @@ import pytest
 
 from experiments.pretrain import TrainConfig
 from pcal_jax import validate
-from pcal_jax.adapt import apply_network
+from pcal_jax.adapt import apply_network, trainable_leaves
 from pcal_jax.config import AdaptConfig, override
 from pcal_jax.data.splits import DataConfig
 from pcal_jax.losses import ChamferNormalOptions
@@ -105,6 +105,7 @@ def test_a_traced_value_is_named_as_such_under_jit():
     (lambda: AdaptConfig(network_dtype="float16"), r"AdaptConfig\.network_dtype must be one of 'float32', 'bfloat16', got 'float16'"),
     (lambda: TrainConfig(network_dtype="fp16"), r"TrainConfig\.network_dtype must be one of 'float32', 'bfloat16', got 'fp16'"),
     (lambda: apply_network(None, {}, np.zeros((1, 16, 32, 3)), dtype="half"), r"apply_network: dtype must be one of 'float32', 'bfloat16', got 'half'"),
+    (lambda: trainable_leaves({}, "bn_afine"), r"trainable_leaves: updates must be one of 'all', 'bn_affine', 'bn_stats', 'none', got 'bn_afine'"),
     (lambda: TrainConfig(loss="mse"), r"TrainConfig\.loss must be one of 'l1', 'berhu', got 'mse'"),
     (lambda: TrainConfig(model="giant"), r"TrainConfig\.model must be one of 'default', 'paper', 'smoke', got 'giant'"),
     (lambda: DataConfig(source_style="baroque"), r"DataConfig\.source_style must be one of .*'source'.*, got 'baroque'"),

@@ -113,8 +113,9 @@ def network_functions(model, variables, *, dtype: str = "float32"):
 
     ``fwdbwd`` is the gradient of the summed prediction w.r.t. the parameters (eval-mode
     BatchNorm, as every method but bn_stats adapts), ``fwdbwd_bn`` w.r.t. BatchNorm's affine
-    parameters only (what tent updates: a backward through every layer, no kernel gradient); with ``dtype="bfloat16"`` parameters and
-    images are cast inside, as ``AdaptConfig.network_dtype`` does (the gradient comes back in float32).
+    parameters only (what tent updates: a backward through every layer, no kernel gradient);
+    with ``dtype="bfloat16"`` parameters and images are cast inside, as
+    ``AdaptConfig.network_dtype`` does (the gradient comes back in float32).
     """
     stats = variables["batch_stats"]
 

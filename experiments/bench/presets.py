@@ -107,9 +107,6 @@ def required_work(method: str, b: int, n: int, *, pseudo_label_rotations: int = 
     ``stretch_taken=False``: a batch with no small or large scene, where ours/tent skip the
     stretch loss's reference forwards (``methods.ours_objective``'s cond).
     """
-    if method in ("ours", "tent") and not stretch_taken:
-        kind = "fwdbwd" if method == "ours" else "fwdbwd_bn"
-        return [(kind, b), (kind, b * n)]
     table = {
         "no_adaptation": [],
         "bn_stats": [("fwd_train", b)],
@@ -126,6 +123,8 @@ def required_work(method: str, b: int, n: int, *, pseudo_label_rotations: int = 
     }
     if method not in table:
         raise KeyError(f"no required-work entry for method {method!r}")
+    if method in ("ours", "tent") and not stretch_taken:
+        return [(kind, nb) for kind, nb in table[method] if kind != "ref"]
     return table[method]
 
 
