@@ -7,17 +7,20 @@ the scripts, never in the ``pcal_jax`` library.
 
 import os
 from pathlib import Path
+from typing import Optional
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
 
-def enable_compilation_cache(min_compile_time_s: float = 1.0) -> Path:
+def enable_compilation_cache(min_compile_time_s: Optional[float] = None) -> Path:
     """Turn on JAX's persistent compilation cache for this process; returns its folder.
 
     ``$PCAL_JAX_CACHE`` if set, else ``<repo>/.cache/jax`` (beside the data cache, whose own
     variable is ``$PCAL_CACHE``). Repeat runs then skip the XLA compiles that cost most of a
     short sweep on a 2-core CPU. The native kernels (``pcal_jax.native``) are cached beside
     them, in ``<repo>/.cache/native``, unless ``$PCAL_NATIVE_CACHE`` says otherwise.
+    Programs that compile faster than ``min_compile_time_s`` are not written (None: JAX's own
+    ``$JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS`` if set, else 1 s).
     """
     use_repo_native_cache()
     import jax  # lazy: every script imports this package first; bench sets XLA_FLAGS and sweep --dry-run stays jax-free
@@ -25,6 +28,8 @@ def enable_compilation_cache(min_compile_time_s: float = 1.0) -> Path:
     cache = Path(os.environ.get("PCAL_JAX_CACHE", REPO_ROOT / ".cache" / "jax"))
     cache.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(cache))
+    if min_compile_time_s is None:
+        min_compile_time_s = float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", 1.0))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     return cache
 

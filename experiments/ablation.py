@@ -84,7 +84,7 @@ def ablate_room(runner: Runner, split, room: int, *, seed: int = 0) -> Dict[str,
     """MAE on ``room``'s held-out images after offline adaptation with each row of ``LOSSES``."""
     index = np.flatnonzero(split.scene_ids == room)
     images, depths, scenes = split.images[index], split.depths[index], split.scene_ids[index]
-    config = PROTOCOLS[PROTOCOL].adapt_config(runner.config.adapt)
+    config = runner.protocol_adapt_config(PROTOCOL)  # the sweep's offline_10pct cells' N_aug
     source = runner.splits["source_train"]
     out = {}
     for label, name, params in LOSSES:
@@ -155,6 +155,7 @@ def main(argv: Optional[Sequence[str]] = None) -> Dict[str, Dict[str, float]]:
     io.atomic_write_text(out / "ablation.md", text)
     io.atomic_write_json(out / "ablation.json", {"preset": config.preset, "rooms": rooms, "mae": table,
                                                  "validation": args.validation, "seed": args.seed,
+                                                 "num_views": runner.protocol_adapt_config(PROTOCOL).views.num_views,
                                                  "jax_version": jax.__version__})
     print(text)
     print(f"wrote {out / 'ablation.md'}")

@@ -228,12 +228,18 @@ class Runner:
         prefix = name + "."
         return get_method(name, {k[len(prefix):]: v for k, v in self.config.method_params if k.startswith(prefix)})
 
-    def adapter(self, method_name: str, protocol_name: str):
-        """``(Adapter, AdaptConfig)`` of a method under a protocol's N_aug (compiled once, reused)."""
+    def protocol_adapt_config(self, protocol_name: str):
+        """The sweep's ``AdaptConfig`` under a protocol: its N_aug, or the preset's
+        ``protocol_num_views`` where that names the protocol (every cell and the ablation use this)."""
         adapt_config = PROTOCOLS[protocol_name].adapt_config(self.config.adapt)
         overrides = dict(self.config.protocol_num_views)
         if protocol_name in overrides:
             adapt_config = override(adapt_config, {"views.num_views": overrides[protocol_name]})
+        return adapt_config
+
+    def adapter(self, method_name: str, protocol_name: str):
+        """``(Adapter, AdaptConfig)`` of a method under a protocol's N_aug (compiled once, reused)."""
+        adapt_config = self.protocol_adapt_config(protocol_name)
         key = (method_name, adapt_config)
         if key not in self._steps:
             self._steps[key] = (adapt.make_adapter(self.method(method_name), self.model, adapt_config), adapt_config)

@@ -9,10 +9,18 @@ Speed is measured by ``experiments.bench``, never here.
 these shapes never win back (ours' step at 16×32: 24 s → 15 s to compile, the same loss to
 the last digit; ``BENCHMARKS.md``, "Test suite").
 
-``--xla_backend_optimization_level=2`` (LLVM's -O2, not -O3): ours' smoke step compiles in
-15 s instead of 25 s, the same loss to the last digit (``pcal_jax.adapt`` compiles its steps
-so everywhere). Not level 0: it miscompiles chained bilinear sampling on this jaxlib (errors up
-to 0.85 on a [0, 1] image, caught by the pseudo-label and photometric tests).
+``--xla_backend_optimization_level=1`` (LLVM's -O1, not -O3) for everything but the adaptation
+steps, which keep the project's -O2 (``pcal_jax.adapt.step_compiler_options``: their compile
+options win over these flags, so the tests compile the steps users run). The smoke network's
+two-pass gradient compiles in 2.2 s instead of 3.0 s at -O2 (with the next flag). Not level 0:
+it miscompiles chained bilinear sampling on this jaxlib (errors up to 0.85 on a [0, 1] image,
+caught by the pseudo-label and photometric tests); level 1 passes every test here.
+
+``--xla_cpu_max_isa=SSE4_2``: LLVM generates 128-bit code for the fused kernels, which is
+cheaper to compile (the network's two-pass gradient 4.3 → 3.0 s, ours' smoke step 8.9 → 7.9 s)
+and no slower that matters at these shapes; the convolutions are library calls either way.
+Values agree with the AVX2 code to float rounding (ours' smoke loss 0.191306308 → 0.191306323).
+Both flags together: the cold suite 813 → 682 worker-seconds (``BENCHMARKS.md``, "Test suite").
 
 ``PCAL_JAX_CACHE``: the experiments' own compilation cache (``experiments.enable_compilation_cache``,
 called by every ``main`` and inherited by the sweeps the tests start as subprocesses) is the
@@ -24,7 +32,7 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false "
-                                   "--xla_backend_optimization_level=2")
+                                   "--xla_backend_optimization_level=1 --xla_cpu_max_isa=SSE4_2")
 # The native kernels (pcal_jax.native) build into the repo's cache, not ~/.cache.
 os.environ.setdefault("PCAL_NATIVE_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "native"))
 
@@ -33,7 +41,8 @@ import jax  # noqa: E402  (after the environment above)
 _CACHE = Path(__file__).resolve().parents[1] / ".cache" / "jax-tests"
 os.environ.setdefault("PCAL_JAX_CACHE", str(_CACHE))
 jax.config.update("jax_compilation_cache_dir", str(_CACHE))
-jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]))
 
 
 def pytest_xdist_auto_num_workers(config):

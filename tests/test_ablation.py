@@ -18,17 +18,31 @@ def run(tmp_path_factory):
     # Two rows keep it short: the source network, and one of our losses alone.
     patch.setattr(ablation, "LOSSES", (("No Adaptation", "no_adaptation", {}),
                                        ("Normal", "ours", {"stretch_weight": 0.0, "chamfer_weight": 0.0})))
+    configs = []  # (method, AdaptConfig) of every step the ablation builds (the real make_adapter runs)
+    make_adapter = adapt.make_adapter
+
+    def recording_make_adapter(method, model, config, **kwargs):
+        configs.append((method.name, config))
+        return make_adapter(method, model, config, **kwargs)
+
+    patch.setattr(ablation.adapt, "make_adapter", recording_make_adapter)
     try:
         table = ablation.main(["--preset", "smoke", "--out", str(out), "--no-progress"])
     finally:
         patch.undo()
-    return out, table
+    return out, table, configs
 
 
 def test_ablation_writes_ours_beside_the_papers_table(run):
-    out, table = run
+    out, table, configs = run
     saved = json.loads((out / "ablation.json").read_text())
     assert saved["mae"] == table and set(table) == {"target", "large"}
+    # The budget of the sweep's offline_10pct cells: the smoke preset's N_aug for that protocol
+    # (2), not the protocol's own 10, so Table B.2's rows are the sweep's cells on one room.
+    cell_config = ablation.Runner(ablation.get_config("smoke"), out, progress=False).adapter("ours", "offline_10pct")[1]
+    ours = [config for name, config in configs if name == "ours"]
+    assert cell_config.views.num_views == 2 and len(ours) == 2 and all(c == cell_config for c in ours)
+    assert saved["num_views"] == 2
     text = (out / "ablation.md").read_text()
     assert "paper (real data, OmniScenes): Room 5" in text and "0.2699" in text  # the paper's Normal, Room 5
     assert "| Normal |" in text and "| No Adaptation |" in text
@@ -37,7 +51,7 @@ def test_ablation_writes_ours_beside_the_papers_table(run):
 
 
 def test_no_adaptation_row_is_the_source_network_on_the_held_out_images(run):
-    out, table = run
+    out, table, _ = run
     saved = json.loads((out / "ablation.json").read_text())
     runner = ablation.Runner(ablation.get_config("smoke"), out, progress=False)
     kinds = {split_name: kind for split_name, _, _, kind in ablation.ROOMS}

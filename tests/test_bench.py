@@ -163,8 +163,9 @@ def test_sharded_step_equals_single_device_step():
     # Exactly the devices section's child: ours' smoke step, batch axis over 2 virtual devices.
     flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
     # The tests' persistent compilation cache (conftest) also serves the child on reruns.
-    cache = {"JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir or ""),
-             "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "1"} if jax.config.jax_compilation_cache_dir else {}
+    cache = ({"JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
+              "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(jax.config.jax_persistent_cache_min_compile_time_secs)}
+             if jax.config.jax_compilation_cache_dir else {})
     result = runner.run_child({"preset": "smoke", "kind": "devices", "devices": 2, "repeats": 1},
                              env={"XLA_FLAGS": flags, **cache}, timeout=300, echo=False)
     assert "error" not in result, result.get("error")
@@ -515,7 +516,11 @@ def test_remat_section_measures_the_same_gradient_under_each_policy():
 
 def test_adapt_study_runs_the_online_protocol():
     """The adapt study (ours, online protocol, M points) on one smoke scene: one step per batch."""
-    row = step.task_adapt({"preset": "smoke", "M": 64, "scenes": 1})
+    # M = the smoke preset's own num_points (one of its study's): the step is then the program the
+    # sweep and test_adapt compile, found in the persistent cache instead of compiled again.
+    m = lib.knobs(presets.bench_presets()["smoke"].adapt).num_points
+    assert m in presets.bench_presets()["smoke"].subsample_points
+    row = step.task_adapt({"preset": "smoke", "M": m, "scenes": 1})
     batch = lib.knobs(presets.bench_presets()["smoke"].adapt).batch_size
     assert row["steps"] == -(-row["images"] // batch) and row["skipped"] == 0
     assert np.isfinite(row["mae"]) and np.isfinite(row["mae_before"]) and row["mae"] != row["mae_before"]
