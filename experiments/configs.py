@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Tuple
 
-from pcal_jax.config import AdaptConfig, stable_identity
+from pcal_jax.config import AdaptConfig, override, stable_identity
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.methods import METHODS
 from pcal_jax.protocols import PROTOCOLS
@@ -20,7 +20,8 @@ from pcal_jax.shifts import SHIFTS
 from pcal_jax.stretch import SceneSizeRule
 from pcal_jax.views import ViewConfig
 
-__all__ = ["SweepConfig", "get_config", "PRESETS", "ONLINE_SHIFTS", "OFFLINE_PROTOCOLS"]
+__all__ = ["SweepConfig", "get_config", "PRESETS", "ONLINE_SHIFTS", "OFFLINE_PROTOCOLS", "Variant", "VARIANTS",
+           "PAPER_RECIPE_FIELDS", "COLUMNS"]
 
 # The ten online shifts, in the order of the paper's tables (B.28-B.39).
 ONLINE_SHIFTS = (
@@ -32,6 +33,41 @@ OFFLINE_PROTOCOLS = ("offline_5pct", "offline_10pct")
 OFFLINE_SHIFT = "dataset_shift"
 
 ALL_METHODS = tuple(METHODS)  # the registry's order: the paper's table order
+
+# The AdaptConfig fields where ``default`` departs from the official recipe for accuracy, chosen on
+# validation scenes (decisions 1, 4, 5, 9, 11). Its other departures are cost and budget: M query
+# points, the network's size, one image per step, and they stay. ``ours_paper`` takes the ``paper``
+# preset's value of each of these, so a table shows what the departures buy (issue 17, item 4).
+PAPER_RECIPE_FIELDS = ("learning_rate", "views.max_translation", "views.fill_holes", "views.per_loss",
+                       "scene_size.low", "scene_size.high", "scene_size.log_depth")
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    """A sweep column that runs the registry method ``base`` under other ``AdaptConfig`` values.
+
+    ``changes``: ``(dotted field, value)`` pairs applied on top of the sweep's config for every
+    protocol (after the protocol's N_aug, which no variant changes). A variant has no row in the
+    paper's tables, so the comparisons with the paper and the "best other method" ignore it.
+    """
+
+    base: str
+    changes: Tuple[Tuple[str, Any], ...]
+    label: str
+
+    def adapt_config(self, config: AdaptConfig) -> AdaptConfig:
+        return override(config, dict(self.changes))
+
+
+def _paper_recipe() -> Tuple[Tuple[str, Any], ...]:
+    """``(field, the paper preset's value)`` for each of ``PAPER_RECIPE_FIELDS``."""
+    out = []
+    for dotted in PAPER_RECIPE_FIELDS:
+        value = _paper_adapt()
+        for part in dotted.split("."):
+            value = getattr(value, part)
+        out.append((dotted, value))
+    return tuple(out)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,8 +93,8 @@ class SweepConfig:
     method_params: Tuple[Tuple[str, Any], ...] = ()
 
     def __post_init__(self):
-        for field, valid in (("methods", METHODS), ("shifts", SHIFTS), ("protocols", PROTOCOLS),
-                             ("qualitative_methods", METHODS)):
+        for field, valid in (("methods", COLUMNS), ("shifts", SHIFTS), ("protocols", PROTOCOLS),
+                             ("qualitative_methods", COLUMNS)):
             names = getattr(self, field)
             unknown = [n for n in names if n not in valid]
             if unknown:
@@ -149,23 +185,29 @@ def _paper() -> SweepConfig:
     # CPU): Eq. 1 on mean log depth (0.1 / 0.9), holes of the splat left black, metric losses.
     # Kept departures, for cost: M = 4096 query points per image instead of every pixel, and
     # the network's activations rematerialised (remat_network: same values, less memory).
-    return SweepConfig(
-        preset="paper", data="paper", model="paper", pretrain_preset="paper",
-        adapt=AdaptConfig(
-            learning_rate=1e-5, weight_decay=1e-4, batch_size=4, epochs=1,
-            views=ViewConfig(num_views=10, max_translation=0.5, splat_max_depth=20.0, fill_holes=False),
-            geometry=ChamferNormalOptions(num_points=4096, num_neighbors=15, max_sq_dist=0.5, chunk=1024,
-                                          scale_invariant=False),
-            scene_size=SceneSizeRule(low=0.1, high=0.9, sigma=0.8, log_depth=True),
-            remat_network=True,
-        ),
+    return SweepConfig(preset="paper", data="paper", model="paper", pretrain_preset="paper", adapt=_paper_adapt())
+
+
+def _paper_adapt() -> AdaptConfig:
+    return AdaptConfig(
+        learning_rate=1e-5, weight_decay=1e-4, batch_size=4, epochs=1,
+        views=ViewConfig(num_views=10, max_translation=0.5, splat_max_depth=20.0, fill_holes=False),
+        geometry=ChamferNormalOptions(num_points=4096, num_neighbors=15, max_sq_dist=0.5, chunk=1024,
+                                      scale_invariant=False),
+        scene_size=SceneSizeRule(low=0.1, high=0.9, sigma=0.8, log_depth=True),
+        remat_network=True,
     )
 
 
 def _report() -> SweepConfig:
     # The default preset on 3 sets of target rooms × 2 adaptation seeds: the tables' intervals
-    # then resample 18 rooms per setting instead of 6 (six default sweeps of work; --dry-run).
-    return _default().replace(preset="report", data_seeds=(0, 1, 2), seeds=(0, 1))
+    # then resample 18 rooms per setting instead of 6 (seven default sweeps of work; --dry-run).
+    # It carries the official-recipe column too (``ours_paper``): 5 min more per default sweep, so
+    # the default preset leaves it to ``--methods`` (its 20-minute budget, issue 17).
+    return _default().replace(preset="report", data_seeds=(0, 1, 2), seeds=(0, 1), methods=COLUMNS)
 
 
 PRESETS = {"smoke": _smoke, "default": _default, "paper": _paper, "report": _report}
+
+VARIANTS = {"ours_paper": Variant("ours", _paper_recipe(), "Ours (official recipe)")}
+COLUMNS = ALL_METHODS + tuple(VARIANTS)  # what a sweep's ``methods`` may name

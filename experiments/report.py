@@ -20,7 +20,7 @@ from typing import Dict, Iterable, List, Mapping, Sequence
 import numpy as np
 from matplotlib.figure import Figure
 
-from experiments.configs import ONLINE_SHIFTS
+from experiments.configs import COLUMNS, ONLINE_SHIFTS, VARIANTS
 from experiments.stats import Interval, paired_bootstrap, room_means
 from pcal_jax import io
 from pcal_jax.methods import METHODS
@@ -90,6 +90,14 @@ def _interval_text(interval: Interval) -> str:
     return f"{interval.mean:+.4f} [{interval.low:+.4f}, {interval.high:+.4f}]" + (" †" if interval.significant else "")
 
 
+def _competitors(methods: Iterable[str]) -> List[str]:
+    """The methods ours is ranked against: every non-oracle one but ours and ours' variants."""
+    return [m for m in methods if m != "ours" and m not in VARIANTS and not (m in METHODS and METHODS[m].oracle)]
+
+
+LABELS = {**{m: METHODS[m].label for m in METHODS}, **{v: VARIANTS[v].label for v in VARIANTS}}
+
+
 def comparisons(records: Sequence[Mapping]) -> Dict[tuple, dict]:
     """Per (protocol, shift): each method's MAE difference to no_adaptation, and ours' to the best
     other non-oracle method, as paired-bootstrap ``Interval``s over rooms (seeds averaged per room).
@@ -116,7 +124,7 @@ def comparisons(records: Sequence[Mapping]) -> Dict[tuple, dict]:
             for m in by_method:
                 if m != "no_adaptation" and (found := interval(m, "no_adaptation")) is not None:
                     vs_none[m] = found
-        others = [m for m in by_method if m != "ours" and not (m in METHODS and METHODS[m].oracle)]
+        others = _competitors(by_method)
         ours_vs_best = None
         if "ours" in rooms and others:
             best = min(others, key=lambda m: means[key][m]["MAE"])
@@ -138,7 +146,7 @@ def significance_counts(records: Sequence[Mapping]) -> Dict[str, tuple]:
         beats += rows["ours"]["MAE"] < rows["no_adaptation"]["MAE"]
         vs = compared[key]["vs_none"].get("ours")
         beats_sig += bool(vs is not None and vs.significant and vs.mean < 0)
-        others = [m for m in rows if m != "ours" and not (m in METHODS and METHODS[m].oracle)]
+        others = _competitors(rows)
         best += all(rows["ours"]["MAE"] < rows[m]["MAE"] for m in others)
         pair = compared[key]["ours_vs_best"]
         best_sig += bool(pair is not None and pair[1].significant and pair[1].mean < 0)
@@ -238,8 +246,7 @@ def paper_agreement(records: Sequence[Mapping], dataset: str = "aggregated") -> 
 
 def _setting_tables(records: Sequence[Mapping], paper: Mapping, paper_label: str, heading: str) -> List[str]:
     """One table per (protocol, shift) of ``records``, each followed by the paper's."""
-    order = list(METHODS)
-    labels = {m: METHODS[m].label for m in METHODS}
+    order, labels = list(COLUMNS), LABELS
     oracle = [m for m in METHODS if METHODS[m].oracle]
     ours, compared = _mean_over_seeds(records), comparisons(records)
     parts: List[str] = []
@@ -265,7 +272,7 @@ def _setting_tables(records: Sequence[Mapping], paper: Mapping, paper_label: str
 
 
 def _summary_table(records: Sequence[Mapping], paper: Mapping) -> str:
-    order = list(METHODS)
+    order = list(COLUMNS)
     ours = _mean_over_seeds(records)
     keys = sorted(ours, key=lambda k: (_protocol_rank(k[0]), _shift_rank(k[1])))
     summary_methods = [m for m in order if m != "no_adaptation" and any(m in ours[k] for k in keys)]
@@ -376,14 +383,14 @@ def mae_figure(records: Sequence[Mapping], path: Path) -> Path:
     """Grouped bars: MAE per online shift (x) and method (colour)."""
     ours = _mean_over_seeds(records)
     keys = sorted(ours, key=lambda k: (_protocol_rank(k[0]), _shift_rank(k[1])))
-    methods = [m for m in METHODS if any(m in ours[k] for k in keys)]
+    methods = [m for m in COLUMNS if any(m in ours[k] for k in keys)]
     fig = Figure(figsize=(max(6, 1.2 * len(keys)), 4))
     ax = fig.subplots()
     width = 0.8 / max(1, len(methods))
     for i, m in enumerate(methods):
         x = [j + i * width for j, k in enumerate(keys) if m in ours[k]]
         y = [ours[k][m]["MAE"] for k in keys if m in ours[k]]
-        ax.bar(x, y, width, label=METHODS[m].label)
+        ax.bar(x, y, width, label=LABELS[m])
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(keys))])
     ax.set_xticklabels([f"{p}\n{s}" for p, s in keys], rotation=45, ha="right", fontsize=7)
     ax.set_ylabel("MAE (m)")

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 import pcal_jax
 from experiments import REPO_ROOT, enable_compilation_cache, report
-from experiments.configs import OFFLINE_SHIFT, PRESETS, SweepConfig, get_config
+from experiments.configs import COLUMNS, OFFLINE_SHIFT, PRESETS, VARIANTS, SweepConfig, get_config
 from experiments.report import read_results
 from experiments.pretrain import ensure_source_checkpoint
 from pcal_jax import adapt, io, metrics
@@ -108,7 +108,7 @@ def resolve_config(args: argparse.Namespace) -> SweepConfig:
     config = get_config(args.preset)
     changes = {}
     for field, text, valid in (
-        ("methods", args.methods, list(METHODS)),
+        ("methods", args.methods, list(COLUMNS)),
         ("shifts", args.shifts, list(SHIFTS)),
         ("protocols", args.protocols, list(PROTOCOLS)),
     ):
@@ -224,22 +224,26 @@ class Runner:
         return self._shifted[key]
 
     def method(self, name: str):
-        """The registry entry ``name`` with the config's ``method_params`` applied."""
+        """The registry entry ``name`` (a variant's base method) with the config's ``method_params``."""
+        name = VARIANTS[name].base if name in VARIANTS else name
         prefix = name + "."
         return get_method(name, {k[len(prefix):]: v for k, v in self.config.method_params if k.startswith(prefix)})
 
-    def protocol_adapt_config(self, protocol_name: str):
+    def protocol_adapt_config(self, protocol_name: str, method_name: Optional[str] = None):
         """The sweep's ``AdaptConfig`` under a protocol: its N_aug, or the preset's
-        ``protocol_num_views`` where that names the protocol (every cell and the ablation use this)."""
+        ``protocol_num_views`` where that names the protocol (every cell and the ablation use this),
+        then the changes of ``method_name`` if that is a variant (``experiments.configs.VARIANTS``)."""
         adapt_config = PROTOCOLS[protocol_name].adapt_config(self.config.adapt)
         overrides = dict(self.config.protocol_num_views)
         if protocol_name in overrides:
             adapt_config = override(adapt_config, {"views.num_views": overrides[protocol_name]})
+        if method_name in VARIANTS:
+            adapt_config = VARIANTS[method_name].adapt_config(adapt_config)
         return adapt_config
 
     def adapter(self, method_name: str, protocol_name: str):
         """``(Adapter, AdaptConfig)`` of a method under a protocol's N_aug (compiled once, reused)."""
-        adapt_config = self.protocol_adapt_config(protocol_name)
+        adapt_config = self.protocol_adapt_config(protocol_name, method_name)
         key = (method_name, adapt_config)
         if key not in self._steps:
             self._steps[key] = (adapt.make_adapter(self.method(method_name), self.model, adapt_config), adapt_config)
@@ -331,7 +335,8 @@ def estimate_seconds(cells: Sequence[Cell], config: SweepConfig) -> float:
         protocol = PROTOCOLS[cell.protocol]
         n_views = dict(config.protocol_num_views).get(cell.protocol, protocol.num_views or config.adapt.views.num_views)
         adapt_images = images if protocol.train_fraction is None else max(1, math.ceil(images * protocol.train_fraction))
-        cost = per_image_step.get(cell.method, 0.04 * (1 + n_views))
+        per_loss = (VARIANTS[cell.method].adapt_config(config.adapt) if cell.method in VARIANTS else config.adapt).views.per_loss
+        cost = per_image_step.get(cell.method, 0.04 * (1 + n_views * (2 if per_loss else 1)))
         total += adapt_images * cost * scale + 0.5
         if (cell.method, n_views) not in compiled:
             compiled.add((cell.method, n_views))

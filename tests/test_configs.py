@@ -4,7 +4,7 @@ import dataclasses
 
 import pytest
 
-from experiments.configs import PRESETS, get_config
+from experiments.configs import PRESETS, VARIANTS, get_config
 from pcal_jax.config import AdaptConfig, flat_fields, override
 from pcal_jax.methods import METHODS
 
@@ -65,7 +65,10 @@ def test_library_defaults_are_the_official_values_where_one_exists():
 def test_every_preset_builds_and_names_known_methods():
     for name in PRESETS:
         config = get_config(name)
-        assert set(config.methods) <= set(METHODS)
+        # Registry methods, and variants of one (a base in the registry, fields AdaptConfig has).
+        assert set(config.methods) <= set(METHODS) | set(VARIANTS)
+    for variant in VARIANTS.values():
+        assert variant.base in METHODS and variant.adapt_config(AdaptConfig()) != AdaptConfig()
         assert dataclasses.asdict(config)["adapt"]["views"]["num_views"] == config.adapt.views.num_views
     with pytest.raises(KeyError, match="valid presets"):
         get_config("huge")

@@ -71,6 +71,45 @@ def test_smoke_preset_end_to_end(smoke_run):
         assert png.read_bytes()[:8] == PNG, png
 
 
+def _dotted(config, name):
+    for part in name.split("."):
+        config = getattr(config, part)
+    return config
+
+
+def test_the_official_recipe_column_is_ours_under_the_paper_presets_values(smoke_run, tmp_path):
+    from experiments import report
+    from experiments.configs import PAPER_RECIPE_FIELDS, VARIANTS
+
+    config = get_config("smoke")
+    runner = sweep.Runner(config, tmp_path, progress=False)
+    paper = get_config("paper").adapt
+    for protocol in ("online", "offline_5pct"):
+        adapt_config = runner.adapter("ours_paper", protocol)[1]
+        own = runner.adapter("ours", protocol)[1]
+        # The recipe's fields take the paper preset's values (lr 1e-5, 0.5 m views, holes black,
+        # a view per loss, Eq. 1 on mean log depth), every other field stays the sweep's own.
+        assert {f: _dotted(adapt_config, f) for f in PAPER_RECIPE_FIELDS} == {f: _dotted(paper, f) for f in PAPER_RECIPE_FIELDS}
+        assert adapt_config.learning_rate == 1e-5 != own.learning_rate and adapt_config.views.per_loss
+        assert adapt_config.views.num_views == own.views.num_views and adapt_config.geometry == own.geometry
+        assert adapt_config.batch_size == own.batch_size
+    assert runner.method("ours_paper") == runner.method("ours")
+
+    # One cell end to end beside the smoke sweep's: same images, another result.
+    record = runner.run_cell(sweep.Cell("online", "dataset_shift", "ours_paper", 0, 0))
+    records = _lines(smoke_run / "cells.jsonl")
+    ours = next(r for r in records if r["cell"] == "online/dataset_shift/ours/seed0")
+    assert record["method"] == "ours_paper" and record["num_images"] == ours["num_images"]
+    assert record["scene_mae"].keys() == ours["scene_mae"].keys() and record["MAE"] != ours["MAE"]
+
+    # The report shows it as a column; the paper has no such row, so the agreement with the
+    # paper and "ours against the best other method" are what they are without it.
+    both = records + [record]
+    assert VARIANTS["ours_paper"].label in report.tables_markdown(both)
+    assert report.paper_agreement(both) == report.paper_agreement(records)
+    assert report.significance_counts(both) == report.significance_counts(records)
+
+
 def test_gap_anatomy_reads_the_sweeps_cells(smoke_run, capsys):
     from experiments import diagnose
 
