@@ -29,7 +29,11 @@ def enable_compilation_cache(min_compile_time_s: Optional[float] = None) -> Path
     cache.mkdir(parents=True, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", str(cache))
     if min_compile_time_s is None:
-        min_compile_time_s = float(os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", 1.0))
+        text = os.environ.get("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+        try:
+            min_compile_time_s = float(text)
+        except ValueError:
+            raise ValueError(f"$JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS must be a number of seconds, got {text!r}") from None
     jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_time_s))
     return cache
 

@@ -350,3 +350,21 @@ def test_gap_anatomy_table_marks_a_target_with_no_gap():
                                                 shape=0.25)]).splitlines()
     assert line[2] == "| small_scene | stanford | 0.400 | -0.050 | — | — | — | 0.95 |"
     assert line[3] == "| small_scene | omniscenes | 0.400 | +0.400 | +25 % | +50 % | +25 % | 0.95 |"
+
+
+def test_the_compilation_cache_threshold_follows_jaxs_variable(monkeypatch):
+    import jax
+    from experiments import enable_compilation_cache
+
+    before = jax.config.jax_persistent_cache_min_compile_time_secs
+    try:
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.25")
+        enable_compilation_cache()
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.25
+        enable_compilation_cache(2.0)  # an explicit value wins
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 2.0
+        monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "soon")
+        with pytest.raises(ValueError, match=r"JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS must be a number.*'soon'"):
+            enable_compilation_cache()
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", before)
