@@ -12,7 +12,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Tuple
 
-from pcal_jax.config import AdaptConfig, override, stable_identity
+from pcal_jax.config import AdaptConfig, field_value, override, stable_identity
 from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.methods import METHODS
 from pcal_jax.protocols import PROTOCOLS
@@ -61,13 +61,8 @@ class Variant:
 
 def _paper_recipe() -> Tuple[Tuple[str, Any], ...]:
     """``(field, the paper preset's value)`` for each of ``PAPER_RECIPE_FIELDS``."""
-    out = []
-    for dotted in PAPER_RECIPE_FIELDS:
-        value = _paper_adapt()
-        for part in dotted.split("."):
-            value = getattr(value, part)
-        out.append((dotted, value))
-    return tuple(out)
+    paper = _paper_adapt()
+    return tuple((name, field_value(paper, name)) for name in PAPER_RECIPE_FIELDS)
 
 
 @dataclasses.dataclass(frozen=True)

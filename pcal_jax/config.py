@@ -22,7 +22,7 @@ from pcal_jax.losses import ChamferNormalOptions
 from pcal_jax.stretch import SceneSizeRule
 from pcal_jax.views import ViewConfig
 
-__all__ = ["AdaptConfig", "NETWORK_DTYPES", "override", "flat_fields", "stable_identity"]
+__all__ = ["AdaptConfig", "NETWORK_DTYPES", "override", "field_value", "flat_fields", "stable_identity"]
 
 
 NETWORK_DTYPES = ("float32", "bfloat16")
@@ -137,6 +137,18 @@ def override(config: Any, changes: Mapping[str, Any]) -> Any:
     for head, sub in nested.items():
         top[head] = override(getattr(config, head), sub)
     return dataclasses.replace(config, **top)
+
+
+def field_value(config: Any, name: str) -> Any:
+    """The value of the dotted field ``name`` of a (nested) config dataclass, e.g.
+    ``field_value(config, "views.num_views")``; the reading counterpart of ``override``, and like
+    it, an unknown name raises a ``KeyError`` listing the valid ones."""
+    value = config
+    for part in name.split("."):
+        if not dataclasses.is_dataclass(value) or part not in {f.name for f in dataclasses.fields(value)}:
+            raise KeyError(f"{type(config).__name__} has no field {name!r}; valid: {', '.join(flat_fields(config))}")
+        value = getattr(value, part)
+    return value
 
 
 def flat_fields(config: Any, prefix: str = "") -> Tuple[str, ...]:

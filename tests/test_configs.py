@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 
 from experiments.configs import PRESETS, VARIANTS, get_config
-from pcal_jax.config import AdaptConfig, flat_fields, override
+from pcal_jax.config import AdaptConfig, field_value, flat_fields, override
 from pcal_jax.methods import METHODS
 
 # The official code's values (82magnolia/panoramic-depth-calibration: configs/*.ini, trainer.py,
@@ -72,6 +72,16 @@ def test_every_preset_builds_and_names_known_methods():
         assert dataclasses.asdict(config)["adapt"]["views"]["num_views"] == config.adapt.views.num_views
     with pytest.raises(KeyError, match="valid presets"):
         get_config("huge")
+
+
+def test_field_value_reads_what_override_writes():
+    config = override(AdaptConfig(), {"views.num_views": 4, "scene_size.low": 0.5, "learning_rate": 3e-4})
+    assert [field_value(config, n) for n in ("views.num_views", "scene_size.low", "learning_rate")] == [4, 0.5, 3e-4]
+    for name in flat_fields(config):  # every settable name reads back
+        field_value(config, name)
+    for bad in ("view.num_views", "views.num_view", "learning_rate.x"):
+        with pytest.raises(KeyError, match=rf"AdaptConfig has no field '{bad}'; valid: .*views.num_views"):
+            field_value(config, bad)
 
 
 def test_override_parses_and_validates_dotted_fields():

@@ -71,15 +71,10 @@ def test_smoke_preset_end_to_end(smoke_run):
         assert png.read_bytes()[:8] == PNG, png
 
 
-def _dotted(config, name):
-    for part in name.split("."):
-        config = getattr(config, part)
-    return config
-
-
 def test_the_official_recipe_column_is_ours_under_the_paper_presets_values(smoke_run, tmp_path):
     from experiments import report
     from experiments.configs import PAPER_RECIPE_FIELDS, VARIANTS
+    from pcal_jax.config import field_value
 
     config = get_config("smoke")
     runner = sweep.Runner(config, tmp_path, progress=False)
@@ -89,7 +84,8 @@ def test_the_official_recipe_column_is_ours_under_the_paper_presets_values(smoke
         own = runner.adapter("ours", protocol)[1]
         # The recipe's fields take the paper preset's values (lr 1e-5, 0.5 m views, holes black,
         # a view per loss, Eq. 1 on mean log depth), every other field stays the sweep's own.
-        assert {f: _dotted(adapt_config, f) for f in PAPER_RECIPE_FIELDS} == {f: _dotted(paper, f) for f in PAPER_RECIPE_FIELDS}
+        assert ({f: field_value(adapt_config, f) for f in PAPER_RECIPE_FIELDS}
+                == {f: field_value(paper, f) for f in PAPER_RECIPE_FIELDS})
         assert adapt_config.learning_rate == 1e-5 != own.learning_rate and adapt_config.views.per_loss
         assert adapt_config.views.num_views == own.views.num_views and adapt_config.geometry == own.geometry
         assert adapt_config.batch_size == own.batch_size

@@ -15,7 +15,7 @@ import numpy as np
 
 from experiments.configs import get_config
 from pcal_jax import adapt, losses, methods, stretch, views
-from pcal_jax.config import override
+from pcal_jax.config import field_value, override
 from pcal_jax.knn import knn  # noqa: F401  (re-exported for the studies)
 
 METHODS = methods.METHODS
@@ -53,19 +53,13 @@ class Knobs(NamedTuple):
     network_dtype: str
 
 
-def _field(config, dotted: str):
-    for part in dotted.split("."):
-        config = getattr(config, part)
-    return config
-
-
 def preset_config(name: str):
     """The adaptation config of the sweep preset ``name`` (``experiments.configs``)."""
     return get_config(name).adapt
 
 
 def knobs(config) -> Knobs:
-    values = {name: _field(config, dotted) for name, dotted in KNOB_FIELDS.items()}
+    values = {name: field_value(config, dotted) for name, dotted in KNOB_FIELDS.items()}
     return Knobs(**values, pseudo_label_rotations=methods.METHODS["pseudo_label"].params.num_rotations)
 
 
