@@ -230,16 +230,8 @@ class Runner:
         return get_method(name, {k[len(prefix):]: v for k, v in self.config.method_params if k.startswith(prefix)})
 
     def protocol_adapt_config(self, protocol_name: str, method_name: Optional[str] = None):
-        """The sweep's ``AdaptConfig`` under a protocol: its N_aug, or the preset's
-        ``protocol_num_views`` where that names the protocol (every cell and the ablation use this),
-        then the changes of ``method_name`` if that is a variant (``experiments.configs.VARIANTS``)."""
-        adapt_config = PROTOCOLS[protocol_name].adapt_config(self.config.adapt)
-        overrides = dict(self.config.protocol_num_views)
-        if protocol_name in overrides:
-            adapt_config = override(adapt_config, {"views.num_views": overrides[protocol_name]})
-        if method_name in VARIANTS:
-            adapt_config = VARIANTS[method_name].adapt_config(adapt_config)
-        return adapt_config
+        """``cell_adapt_config`` of this runner's sweep config (every cell and the ablation use this)."""
+        return cell_adapt_config(self.config, protocol_name, method_name)
 
     def adapter(self, method_name: str, protocol_name: str):
         """``(Adapter, AdaptConfig)`` of a method under a protocol's N_aug (compiled once, reused)."""
@@ -319,6 +311,19 @@ def source_state(runner) -> adapt.AdaptState:
     return adapt.make_adapter(get_method("no_adaptation"), runner.model, AdaptConfig()).init(runner.variables)
 
 
+def cell_adapt_config(config: SweepConfig, protocol_name: str, method_name: Optional[str] = None):
+    """The ``AdaptConfig`` a cell runs with: the sweep's, with the protocol's N_aug or the preset's
+    ``protocol_num_views`` where that names the protocol, then the changes of ``method_name`` if
+    that is a variant (``experiments.configs.VARIANTS``)."""
+    adapt_config = PROTOCOLS[protocol_name].adapt_config(config.adapt)
+    overrides = dict(config.protocol_num_views)
+    if protocol_name in overrides:
+        adapt_config = override(adapt_config, {"views.num_views": overrides[protocol_name]})
+    if method_name in VARIANTS:
+        adapt_config = VARIANTS[method_name].adapt_config(adapt_config)
+    return adapt_config
+
+
 def estimate_seconds(cells: Sequence[Cell], config: SweepConfig) -> float:
     """Rough wall-time estimate for ``--dry-run``, from per-step costs measured at 64×128.
 
@@ -333,10 +338,10 @@ def estimate_seconds(cells: Sequence[Cell], config: SweepConfig) -> float:
     images = getattr(data, "approx_target_images", 30)
     for cell in cells:
         protocol = PROTOCOLS[cell.protocol]
-        n_views = dict(config.protocol_num_views).get(cell.protocol, protocol.num_views or config.adapt.views.num_views)
+        cell_views = cell_adapt_config(config, cell.protocol, cell.method).views
+        n_views = cell_views.num_views
         adapt_images = images if protocol.train_fraction is None else max(1, math.ceil(images * protocol.train_fraction))
-        per_loss = (VARIANTS[cell.method].adapt_config(config.adapt) if cell.method in VARIANTS else config.adapt).views.per_loss
-        cost = per_image_step.get(cell.method, 0.04 * (1 + n_views * (2 if per_loss else 1)))
+        cost = per_image_step.get(cell.method, 0.04 * (1 + n_views * (2 if cell_views.per_loss else 1)))
         total += adapt_images * cost * scale + 0.5
         if (cell.method, n_views) not in compiled:
             compiled.add((cell.method, n_views))
