@@ -230,23 +230,66 @@ def antialiased_max_pool(x: Array) -> Array:
     applied as two strided 1-D passes of slices: cheaper on CPU than a grouped conv and exact
     up to float rounding.
     """
-    pooled = max_pool_3x3(x)
-    padded = jnp.pad(pooled, ((0, 0), (1, 1), (1, 1), (0, 0)), mode="reflect")
-    out_h = (padded.shape[1] - 3) // 2 + 1
-    out_w = (padded.shape[2] - 3) // 2 + 1
-    # Rows: taps at 2i, 2i+1, 2i+2 of the padded map.
-    rows = (
-        padded[:, 0 : 2 * out_h - 1 : 2]
-        + 2.0 * padded[:, 1 : 2 * out_h : 2]
-        + padded[:, 2 : 2 * out_h + 1 : 2]
-    ) * 0.25
-    return (
-        rows[:, :, 0 : 2 * out_w - 1 : 2]
-        + 2.0 * rows[:, :, 1 : 2 * out_w : 2]
-        + rows[:, :, 2 : 2 * out_w + 1 : 2]
-    ) * 0.25
+    return _blur_down_2x(_blur_down_2x(max_pool_3x3(x), 1), 2)
 
 
+def _blur_down_taps(x: Array, axis: int) -> Array:
+    # Reflect-pad by one, then taps 2i, 2i+1, 2i+2 of the padded axis weighted [1, 2, 1] / 4.
+    n = x.shape[axis]
+    out = (n - 1) // 2 + 1
+    pad = [(0, 0)] * x.ndim
+    pad[axis] = (1, 1)
+    padded = jnp.pad(x, pad, mode="reflect")
+
+    def taps(start):
+        return jax.lax.slice_in_dim(padded, start, start + 2 * out - 1, stride=2, axis=axis)
+
+    return (taps(0) + 2.0 * taps(1) + taps(2)) * 0.25
+
+
+def _blur_down_2x(x: Array, axis: int) -> Array:
+    """One axis of the anti-aliasing blur: (…, n, …) -> (…, ⌈n/2⌉, …); exact gradient for even n.
+
+    Autodiff of the strided slices gives interior-padded pads, which XLA:CPU runs at well under
+    1 GB/s (the pool's backward at 64×128×8 took 9.0 ms, the max-pool's share 1.3); for even n
+    (every UNet level: sizes are multiples of 2**levels) the transpose is written out instead.
+    """
+    if x.shape[axis] % 2 or x.shape[axis] < 4:
+        return _blur_down_taps(x, axis)
+    return _blur_down_even(x, axis)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _blur_down_even(x: Array, axis: int) -> Array:
+    return _blur_down_taps(x, axis)
+
+
+def _blur_down_even_fwd(x: Array, axis: int):
+    return _blur_down_taps(x, axis), None
+
+
+def _blur_down_even_bwd(axis: int, _, grad: Array):
+    # Output k reads padded 2k, 2k+1, 2k+2 = input 2k−1, 2k, 2k+1 (input −1 is input 1, the
+    # reflection). So input 2k gets g[k] / 2, input 2k+1 gets (g[k] + g[k+1]) / 4, and input 1
+    # also g[0] / 4.
+    m = grad.shape[axis]
+    head = jax.lax.slice_in_dim(grad, 0, 1, axis=axis)
+    rest = jax.lax.slice_in_dim(grad, 1, m, axis=axis)
+    following = jnp.concatenate([rest, jnp.zeros_like(head)], axis=axis)
+    reflected = jnp.concatenate([head, jnp.zeros_like(rest)], axis=axis)
+    return (_interleave(0.5 * grad, 0.25 * (grad + following + reflected), axis),)
+
+
+_blur_down_even.defvjp(_blur_down_even_fwd, _blur_down_even_bwd)
+
+
+def _interleave(even: Array, odd: Array, axis: int) -> Array:
+    """(…, n, …) twice -> (…, 2n, …): ``even`` at 2i, ``odd`` at 2i + 1."""
+    stacked = jnp.stack([even, odd], axis=axis + 1)
+    return stacked.reshape(even.shape[:axis] + (2 * even.shape[axis],) + even.shape[axis + 1:])
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
 def _upsample_axis_2x(x: Array, axis: int) -> Array:
     # PyTorch bilinear, align_corners=False, scale 2: output 2i samples source i − 1/4 and
     # 2i + 1 samples i + 1/4; source coordinates are clamped at the borders (edge replicate).
@@ -257,11 +300,29 @@ def _upsample_axis_2x(x: Array, axis: int) -> Array:
                            axis=axis)
     nxt = jnp.concatenate([jax.lax.slice_in_dim(x, 1, n, axis=axis), jax.lax.slice_in_dim(x, n - 1, n, axis=axis)],
                           axis=axis)
-    even = 0.75 * x + 0.25 * prev
-    odd = 0.75 * x + 0.25 * nxt
-    stacked = jnp.stack([even, odd], axis=axis + 1)
-    shape = x.shape[:axis] + (2 * n,) + x.shape[axis + 1 :]
-    return stacked.reshape(shape)
+    return _interleave(0.75 * x + 0.25 * prev, 0.75 * x + 0.25 * nxt, axis)
+
+
+def _upsample_axis_2x_fwd(x: Array, axis: int):
+    return _upsample_axis_2x(x, axis), None
+
+
+def _upsample_axis_2x_bwd(axis: int, _, grad: Array):
+    # The transpose, one pass (autodiff's slices, pads and concatenates ran 2 × slower): input i
+    # takes 3/4 of outputs 2i and 2i + 1, 1/4 of output 2i + 2 (its right neighbour's even
+    # output) and 1/4 of output 2i − 1; at the borders the clamped taps fall back on themselves.
+    n = grad.shape[axis] // 2
+    pairs = grad.reshape(grad.shape[:axis] + (n, 2) + grad.shape[axis + 1:])
+    even = jax.lax.index_in_dim(pairs, 0, axis + 1, keepdims=False)
+    odd = jax.lax.index_in_dim(pairs, 1, axis + 1, keepdims=False)
+    right = jnp.concatenate([jax.lax.slice_in_dim(even, 1, n, axis=axis), jax.lax.slice_in_dim(odd, n - 1, n, axis=axis)],
+                            axis=axis)
+    left = jnp.concatenate([jax.lax.slice_in_dim(even, 0, 1, axis=axis), jax.lax.slice_in_dim(odd, 0, n - 1, axis=axis)],
+                           axis=axis)
+    return (0.75 * (even + odd) + 0.25 * (right + left),)
+
+
+_upsample_axis_2x.defvjp(_upsample_axis_2x_fwd, _upsample_axis_2x_bwd)
 
 
 def upsample_bilinear_2x(x: Array) -> Array:

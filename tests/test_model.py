@@ -127,6 +127,38 @@ def test_antialiased_max_pool_matches_brute_force(shape):
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
 
 
+def _np_linear_transpose(f, shape, g):
+    """Jᵀg of a linear map f on NumPy arrays of ``shape``, by brute force: f of every basis array."""
+    basis = np.eye(int(np.prod(shape))).reshape(-1, *shape)
+    matrix = np.stack([f(e).ravel() for e in basis], axis=1)  # (outputs, inputs)
+    return (matrix.T @ g.ravel()).reshape(shape)
+
+
+def _np_blur_down(x):
+    """The pool's second half on (H, W): reflect-pad by one, [1,2,1]⊗[1,2,1]/16 at stride 2."""
+    refl = np.pad(x, 1, mode="reflect")
+    filt = np.outer([1, 2, 1], [1, 2, 1]) / 16.0
+    oh, ow = (x.shape[0] - 1) // 2 + 1, (x.shape[1] - 1) // 2 + 1
+    return np.array([[np.sum(refl[2 * i:2 * i + 3, 2 * j:2 * j + 3] * filt) for j in range(ow)] for i in range(oh)])
+
+
+@pytest.mark.parametrize("shape", [(8, 16), (4, 6), (5, 7)])
+def test_antialiased_max_pool_gradient_matches_brute_force(shape):
+    # Even sizes take the written-out transpose of the blur, odd ones autodiff: both must be
+    # Jᵀg of the brute-force blur, chained with the max pool's first-maximum rule.
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(2, *shape, 3)).astype(np.float32)  # continuous: no ties
+    out_shape = ((shape[0] - 1) // 2 + 1, (shape[1] - 1) // 2 + 1)
+    g = rng.normal(size=(2, *out_shape, 3)).astype(np.float32)
+    _, vjp = jax.vjp(M.antialiased_max_pool, jnp.asarray(x))
+    (grad,) = jax.jit(vjp)(jnp.asarray(g))
+    for b in range(2):
+        for c in range(3):
+            through_blur = _np_linear_transpose(_np_blur_down, shape, g[b, :, :, c])
+            np.testing.assert_allclose(np.asarray(grad)[b, :, :, c], _np_max_pool_3x3_grad(x[b, :, :, c], through_blur),
+                                       rtol=1e-5, atol=1e-6)
+
+
 def _np_max_pool_3x3_grad(x, g):
     """Gradient of sum(g * maxpool3x3(x)) by brute force: each window's first maximum
     (row-major, PyTorch's and XLA's select rule) receives that output's g."""
@@ -184,6 +216,19 @@ def test_upsample_matches_pytorch_bilinear_formula():
     out = np.asarray(jax.jit(M.upsample_bilinear_2x)(x))
     expected = np.stack([np.stack([_np_upsample_bilinear_2x(x[b, :, :, c]) for c in range(4)], -1) for b in range(2)])
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("shape", [(3, 5), (1, 4)])
+def test_upsample_gradient_is_the_transpose_of_the_bilinear_formula(shape):
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(2, *shape, 2)).astype(np.float32)
+    g = rng.normal(size=(2, 2 * shape[0], 2 * shape[1], 2)).astype(np.float32)
+    _, vjp = jax.vjp(M.upsample_bilinear_2x, jnp.asarray(x))
+    (grad,) = jax.jit(vjp)(jnp.asarray(g))
+    for b in range(2):
+        for c in range(2):
+            expected = _np_linear_transpose(_np_upsample_bilinear_2x, shape, g[b, :, :, c])
+            np.testing.assert_allclose(np.asarray(grad)[b, :, :, c], expected, rtol=1e-5, atol=1e-6)
 
 
 def test_relu_bn_train_and_eval_against_hand_computation():
