@@ -296,6 +296,22 @@ def test_hlo_sources_attribute_instructions_to_their_functions():
     assert profile.categorize([("op_name:", "")]) == "unattributed (no source info)"
 
 
+def test_a_fusion_goes_to_the_part_most_of_its_instructions_come_from():
+    net, step = [("/x/pcal_jax/model.py", "ReluBN.__call__")], [("/x/pcal_jax/adapt.py", "forward")]
+    sources = {"fusion.1": step, "reduce.1": net, "mul.1": net, "add_any.1": step, "param.1": [("op_name:", "")],
+               "fusion.2": step, "select.2": step, "read.2": net, "copy.3": net}
+    fused = {"fusion.1": ["reduce.1", "mul.1", "add_any.1", "param.1"], "fusion.2": ["select.2", "read.2"]}
+    assert profile.thunk_category("fusion.1", sources, fused) == "network (fwd + bwd)"
+    assert profile.thunk_category("fusion.2", sources, fused) == "step bookkeeping (finite checks, select)"  # tie: root's
+    assert profile.thunk_category("copy.3", sources, fused) == "network (fwd + bwd)"  # not a fusion: its own frame
+    # On a real program: every fusion maps to instructions of its own fused computation.
+    text = jax.jit(lambda x: jnp.sum(jnp.sin(x) * 2.0, axis=0)).lower(jnp.ones((64, 8))).compile().as_text()
+    found = profile.hlo_fused_instructions(text)
+    fusions = [line.split("=")[0].split("%")[1].strip() for line in text.splitlines() if " fusion(" in line]
+    assert fusions and all(found[f] for f in fusions)
+    assert all(i in profile.hlo_sources(text) for f in fusions for i in found[f])
+
+
 # ------------------------------------------------------------------- the full-resolution reference
 
 

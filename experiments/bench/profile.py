@@ -2,7 +2,8 @@
 
 The optimised HLO's stack-frame tables name the Python file and function that emitted each
 instruction (``hlo_sources``); a ``jax.profiler`` trace gives each thunk's exclusive time
-(``trace_exclusive_us``); ``categorize`` sorts the stacks into the parts of a step.
+(``trace_exclusive_us``); ``categorize`` sorts the stacks into the parts of a step, and a fusion
+goes to the part most of its fused instructions come from (``thunk_category``).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import shutil
 import tempfile
 from collections import Counter, defaultdict
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple
 
 import jax
 
@@ -131,6 +132,60 @@ def hlo_containers(hlo_text: str) -> set:
     return names
 
 
+UNATTRIBUTED = "unattributed (no source info)"
+
+
+def hlo_fused_instructions(hlo_text: str) -> Dict[str, List[str]]:
+    """Each instruction that calls computations (a fusion, a wrapped op) -> the names of the
+    instructions inside them, nested calls included."""
+    body: Dict[str, List[str]] = defaultdict(list)
+    calls: Dict[str, List[str]] = {}
+    comp = None
+    for raw in hlo_text.splitlines():
+        line = raw.strip()
+        header = re.match(r"(?:ENTRY )?%([\w.\-]+) \(.*\{$", line)
+        if header and " = " not in line.split("(", 1)[0]:
+            comp = header[1]
+            continue
+        m = re.match(r"(?:ROOT )?%([\w.\-]+) = ", line)
+        if m and comp is not None:
+            body[comp].append(m[1])
+            found = re.findall(r"calls=%([\w.\-]+)", line)
+            if found:
+                calls[m[1]] = found
+
+    def inside(name: str, seen: frozenset) -> List[str]:
+        out = []
+        for c in calls.get(name, []):
+            if c in seen:
+                continue
+            for instr in body.get(c, []):
+                out.append(instr)
+                out.extend(inside(instr, seen | {c}))
+        return out
+
+    return {name: inside(name, frozenset()) for name in calls}
+
+
+def thunk_category(name: str, sources: Mapping[str, Sequence[Tuple[str, str]]],
+                   fused: Mapping[str, Sequence[str]]) -> str:
+    """The part of the step a thunk's time belongs to.
+
+    A fusion takes the category most of its attributed fused instructions have (ties to the
+    root's): its root alone can mislead — a network layer's parameter-gradient reduction whose
+    root is the ``add_any`` summing two uses of the parameters carries the frame of the step
+    that made both uses.
+    """
+    own = categorize(sources.get(name, [("op_name:", "")]))
+    votes = Counter(categorize(sources[i]) for i in fused.get(name, ()) if i in sources)
+    votes.pop(UNATTRIBUTED, None)
+    if not votes:
+        return own
+    if votes.get(own) == max(votes.values()):
+        return own
+    return max(votes, key=votes.get)
+
+
 def categorize(stack: Sequence[Tuple[str, str]]) -> str:
     """The part of the step an instruction belongs to, from its source stack."""
     files = [f for f, _ in stack]
@@ -154,7 +209,7 @@ def categorize(stack: Sequence[Tuple[str, str]]) -> str:
         return "geometry (sphere)"
     if any(f.endswith("adapt.py") for f in files):
         return "step bookkeeping (finite checks, select)"
-    return "unattributed (no source info)"
+    return UNATTRIBUTED
 
 
 def trace_exclusive_us(trace_dir: str, reps: int) -> Counter:
@@ -186,7 +241,7 @@ def trace_exclusive_us(trace_dir: str, reps: int) -> Counter:
 def profile_breakdown(compiled, args, *, reps: int = 2) -> Dict[str, float]:
     """ms per call of each part of a compiled step (``categorize``), from an XLA CPU/GPU profile."""
     text = compiled.as_text()
-    sources, containers = hlo_sources(text), hlo_containers(text)
+    sources, containers, fused = hlo_sources(text), hlo_containers(text), hlo_fused_instructions(text)
     tmp = tempfile.mkdtemp(prefix="bench-trace-")
     try:
         with jax.profiler.trace(tmp):
@@ -198,5 +253,5 @@ def profile_breakdown(compiled, args, *, reps: int = 2) -> Dict[str, float]:
     parts: Counter = Counter()
     for name, us in exclusive.items():
         if name in sources and name not in containers:
-            parts[categorize(sources[name])] += us / 1e3
+            parts[thunk_category(name, sources, fused)] += us / 1e3
     return dict(parts)
