@@ -73,6 +73,13 @@ def test_render_step_computes_per_sample_and_overhead():
     assert cells[4] == "—" and cells[5] == "1.46 GB"  # no stepping peak measured; peak with compile
 
 
+def test_step_block_names_each_network_once():
+    plain = "source checkpoint source_default.msgpack (sha256 8038f10ec5ee)"
+    note = step._networks_note([{"networks": {"none": plain, "stretch": plain + ", depths × 0.5 for the stretch branch"}},
+                                {"networks": {"none": "random init (no checkpoint)"}}])
+    assert note.count(plain) == 1 and "depths × 0.5" in note and "random init" in note
+
+
 def test_default_preset_times_ours_in_mixed_precision_beside_float32():
     plan = step.plan_step(presets.bench_presets()["default"], ["ours"], {"preset": "default"})
     dtypes = [lib.knobs(presets.task_config(presets.bench_presets()["default"], task)).network_dtype for task, _ in plan]

@@ -311,7 +311,9 @@ def plan_adapt(preset, methods, base):
 
 def _networks_note(results: Sequence[Mapping[str, Any]]) -> str:
     """' Network: …' naming the weights the steps ran with (``step_network``), '' if unrecorded."""
-    names = sorted({text for r in results for text in r.get("networks", {}).values()})
+    names = {text for r in results for text in r.get("networks", {}).values()}
+    # "X" and "X, depths × 0.5 for the stretch branch": the second says both.
+    names = sorted(n for n in names if not any(other != n and other.startswith(n) for other in names))
     return f" Network: {'; '.join(names)} (`bench.inputs.step_network`)." if names else ""
 
 
@@ -350,11 +352,9 @@ def render_step(results: Sequence[Mapping[str, Any]], preset) -> str:
     text = (f"Batch B = {knobs.batch_size}, N_aug = {knobs.num_views}, M = {knobs.num_points} points per cloud, "
             f"kNN chunk {knobs.knn_chunk}; medians of {preset.repeats} calls after the first; network and step "
             f"timed interleaved in the same process. Samples per step: B·(1 + N_aug) for ours/tent/photometric, "
-            f"B otherwise. Peak RSS of the child process: *stepping*, the high-water mark of the branch's first "
-            f"call of the compiled step, reset just before it, the compiler's freed heap returned first (runtime, "
-            f"program, inputs, XLA's buffers and the states made so far, as a sweep holds them; "
-            f"`bench.timing.reset_peak_rss`); *with compile*, the peak including the compiler's (once per program); "
-            f"XLA temp: the step's temporary buffers by XLA's buffer assignment."
+            f"B otherwise. Peak RSS of the child: *stepping*, the high-water mark of the branch's first call, the "
+            f"compiler's freed heap returned first (`bench.timing.reset_peak_rss`); *with compile*, including the "
+            f"compiler's; XLA temp: the step's temporary buffers."
             + _networks_note(ok)
             + _options_note(ok) + "\n\n" + table(header, rows))
     nets = [r for r in ok if r.get("network_s")]
