@@ -254,7 +254,7 @@ def _blur_down_2x(x: Array, axis: int) -> Array:
     1 GB/s (the pool's backward at 64×128×8 took 9.0 ms, the max-pool's share 1.3); for even n
     (every UNet level: sizes are multiples of 2**levels) the transpose is written out instead.
     """
-    if x.shape[axis] % 2 or x.shape[axis] < 4:
+    if x.shape[axis] % 2:
         return _blur_down_taps(x, axis)
     return _blur_down_even(x, axis)
 

@@ -111,10 +111,7 @@ def _np_antialiased_max_pool(x):
     padded = np.full((h + 2, w + 2), -np.inf)
     padded[1:-1, 1:-1] = x
     pooled = np.array([[padded[i:i + 3, j:j + 3].max() for j in range(w)] for i in range(h)])
-    refl = np.pad(pooled, 1, mode="reflect")
-    filt = np.outer([1, 2, 1], [1, 2, 1]) / 16.0
-    oh, ow = (h + 2 - 3) // 2 + 1, (w + 2 - 3) // 2 + 1
-    return np.array([[np.sum(refl[2 * i:2 * i + 3, 2 * j:2 * j + 3] * filt) for j in range(ow)] for i in range(oh)])
+    return _np_blur_down(pooled)
 
 
 @pytest.mark.parametrize("shape", [(8, 16), (6, 10), (5, 7)])
@@ -142,7 +139,7 @@ def _np_blur_down(x):
     return np.array([[np.sum(refl[2 * i:2 * i + 3, 2 * j:2 * j + 3] * filt) for j in range(ow)] for i in range(oh)])
 
 
-@pytest.mark.parametrize("shape", [(8, 16), (4, 6), (5, 7)])
+@pytest.mark.parametrize("shape", [(8, 16), (4, 6), (2, 4), (5, 7)])
 def test_antialiased_max_pool_gradient_matches_brute_force(shape):
     # Even sizes take the written-out transpose of the blur, odd ones autodiff: both must be
     # Jᵀg of the brute-force blur, chained with the max pool's first-maximum rule.

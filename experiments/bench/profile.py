@@ -21,6 +21,15 @@ import jax
 
 from experiments.bench.timing import block
 
+_INSTRUCTION = re.compile(r"(?:ROOT )?%([\w.\-]+) = ")
+
+
+def _computation_name(line: str) -> Optional[str]:
+    """The name a stripped HLO line opens a computation with (``%name (params) -> type {``), else None."""
+    header = re.match(r"(?:ENTRY )?%([\w.\-]+) \(.*\{$", line)
+    return header[1] if header and " = " not in line.split("(", 1)[0] else None
+
+
 def hlo_sources(hlo_text: str) -> Dict[str, List[Tuple[str, str]]]:
     """Map every HLO instruction name to its Python stack (innermost first) of (file, function).
 
@@ -63,11 +72,11 @@ def hlo_sources(hlo_text: str) -> Dict[str, List[Tuple[str, str]]]:
                         frames[index] = (int(m[1]), int(m[2]))
                 continue
             table = None
-        header = re.match(r"(?:ENTRY )?%([\w.\-]+) \(.*\{$", line)
-        if header and " = " not in line.split("(", 1)[0]:
-            comp = header[1]
+        header = _computation_name(line)
+        if header is not None:
+            comp = header
             continue
-        m = re.match(r"(?:ROOT )?%([\w.\-]+) = ", line)
+        m = _INSTRUCTION.match(line)
         if not m:
             continue
         name = m[1]
@@ -143,11 +152,11 @@ def hlo_fused_instructions(hlo_text: str) -> Dict[str, List[str]]:
     comp = None
     for raw in hlo_text.splitlines():
         line = raw.strip()
-        header = re.match(r"(?:ENTRY )?%([\w.\-]+) \(.*\{$", line)
-        if header and " = " not in line.split("(", 1)[0]:
-            comp = header[1]
+        header = _computation_name(line)
+        if header is not None:
+            comp = header
             continue
-        m = re.match(r"(?:ROOT )?%([\w.\-]+) = ", line)
+        m = _INSTRUCTION.match(line)
         if m and comp is not None:
             body[comp].append(m[1])
             found = re.findall(r"calls=%([\w.\-]+)", line)
