@@ -160,7 +160,49 @@ def test_every_section_has_one_study_and_its_tasks_exist():
     smoke = presets.bench_presets()["smoke"]
     for name, study in cli.STUDIES.items():
         plan = study.plan(smoke, smoke.methods, {"preset": "smoke"})
-        assert plan and all(task["kind"] in cli.TASKS for task, _ in plan), name
+        kinds = cli.WORKERS if study.interleaved else cli.TASKS
+        assert plan and all(task["kind"] in kinds for task, _ in plan), name
+
+
+# ------------------------------------------------------------------- interleaved workers
+
+
+def test_interleaved_workers_time_every_timer_once_per_round():
+    pytest.importorskip("torch")
+    # A real worker (the smoke UNet in PyTorch at batch 1; two timers), three rounds.
+    results = runner.run_interleaved([({"preset": "smoke", "kind": "torch", "batch": 1}, {})], 3, timeout=120,
+                                     echo=False)
+    assert [r.get("error") for r in results] == [None]
+    (r,) = results
+    assert r["batch"] == 1 and r["task"]["batch"] == 1
+    assert sorted(r["times"]) == ["torch:channels_last", "torch:nchw"]
+    assert all(len(ts) == 3 and all(t > 0 for t in ts) for ts in r["times"].values())
+    assert r["peak_rss_mb"] > 0 and r["load_before"] <= r["load_after"]
+
+
+def test_interleaved_worker_that_fails_is_an_error_naming_it():
+    plan = [({"preset": "smoke", "kind": "no_such_worker"}, {})]
+    (result,) = runner.run_interleaved(plan, 1, timeout=120, echo=False)
+    assert "worker exited with 1" in result["error"] and "no_such_worker" in result["error"]
+    assert result["task"]["kind"] == "no_such_worker"
+
+
+def test_vs_torch_ratios_are_taken_within_each_round():
+    step_result = {"task": {"kind": "step", "branches": ["none", "stretch"]}, "method": "ours", "B": 4, "N": 1,
+                   "resolution": [16, 32], "networks": {"none": "random init"},
+                   "logs": {"none": {"stretch_views": 0.0}, "stretch": {"stretch_views": 8.0}},
+                   "required_work": {"none": ["fwdbwd@4", "fwdbwd@4"], "stretch": ["fwdbwd@4", "fwdbwd@4", "ref@8"]},
+                   "times": {"step:none": [10.0, 24.0, 11.0], "step:stretch": [13.0, 26.0, 14.0],
+                             "xla:fwdbwd": [4.0, 10.0, 5.0]}}
+    torch_result = {"task": {"kind": "torch"}, "torch_version": "x", "threads": 2, "batch": 4,
+                    "times": {"torch:nchw": [5.0, 10.0, 5.5], "torch:channels_last": [6.0, 12.0, 6.0]}}
+    text = step.render_vs_torch([step_result, torch_result], presets.bench_presets()["smoke"])
+    assert "faster layout, nchw" in text
+    # Not taken: 10/10, 24/20, 11/11 -> median 1.00, range 1.00-1.20; over XLA: 1.25, 1.20, 1.10.
+    assert "| ours step (stretch not taken) | 2×fwd+bwd(4) | 11.0 s | 1.00 (1.00–1.20) | 1.20 (1.10–1.25) |" in text
+    assert "| ours step (stretch taken) |" in text and "1.30 (1.27–1.30)" in text
+    # XLA's network over oneDNN's: 4/5, 10/10, 5/5.5 -> 0.4, 0.5, 0.4545 (with the factor 2).
+    assert "| XLA fwd+bwd(4), the step's options | — | 5.00 s | 0.45 (0.40–0.50) | 0.50 |" in text
 
 
 # ------------------------------------------------------------------- data parallel
@@ -529,12 +571,14 @@ def test_ynn_section_compiles_one_lowering_both_ways():
 
 
 def test_remat_section_measures_the_same_gradient_under_each_policy():
-    result = network.task_remat({"preset": "smoke", "repeats": 1})
-    assert set(result["time_s"]) == {"none", "dots_saveable", "nothing_saveable"}
+    # Two of the three policies, at the tests' LLVM level (the gradient is the same at any level).
+    result = network.task_remat({"preset": "smoke", "repeats": 1, "policies": ["none", "nothing_saveable"],
+                                 "compiler_options": {"xla_cpu_experimental_ynn_fusion_type": ""}})
+    assert set(result["time_s"]) == {"none", "nothing_saveable"}
     assert result["rel_diff"] < 1e-5, result  # rematerialising recomputes, it does not change the gradient
     assert all(v is None or v >= 0 for v in result["temp_mb"].values())
     text = network.render_remat([result], presets.bench_presets()["smoke"])
-    assert "| dots_saveable |" in text
+    assert "| nothing_saveable |" in text
 
 
 def test_adapt_study_runs_the_online_protocol():

@@ -5,11 +5,12 @@ Examples::
     python -m experiments.bench                                   # default preset, default sections
     python -m experiments.bench --preset paper                    # 256×512, full-width UNet (slow)
     python -m experiments.bench --sections step --methods ours,flip
-    python -m experiments.bench --sections compile,subsample,adapt,xla,torch,maxpool,ynn,remat   # opt-in studies
+    python -m experiments.bench --sections compile,subsample,adapt,xla,torch,vs_torch,maxpool,ynn,remat  # opt-in
+    python -m experiments.bench --preset paper --sections vs_torch --repeats 3
     python -m experiments.bench --preset paper --sections step \\
         --xla-flags=--xla_cpu_scheduler_type=CPU_SCHEDULER_TYPE_MEMORY_OPTIMIZED
 
-Every measurement runs in a fresh child process (``--child``, internal; ``runner``): peak RSS
+Every measurement runs in a fresh child process (``--child`` or ``--worker``, internal; ``runner``): peak RSS
 is then the measurement's own, XLA flags and the host device count can differ per
 measurement, and nothing compiled by one measurement is reused by another (compile times are
 real: the persistent compilation cache is never enabled here). The parent prints each table
@@ -39,6 +40,9 @@ Sections (``--sections``, comma-separated; ``all`` = every one):
 * ``adapt`` — adapted MAE vs M (``ours``, online protocol on the target split).
 * ``xla`` — the network under XLA CPU flags / bf16 / XLA's reduce-window max-pool, against the baseline.
 * ``torch`` — a faithful PyTorch version of the same UNet (optional: skipped without torch).
+* ``vs_torch`` — ``ours``' step (both branches) and XLA's fwd+bwd at its batch beside PyTorch's
+  fwd+bwd, in two workers that stay alive and are timed in turn, round after round (each ratio
+  within a round: issue 19's "step ≤ 1.1 × 2 × oneDNN's fwd+bwd" measured under one drift).
 * ``maxpool`` — the network's fwd+bwd with ``model.max_pool_3x3`` vs XLA's reduce-window max,
   interleaved in one process (what the shifted-slice pool saves).
 * ``ynn`` — the network's fwd and fwd+bwd at the step's batch sizes compiled with XLA's default
@@ -66,10 +70,11 @@ from experiments import REPO_ROOT, use_repo_native_cache
 from experiments.bench import knn, lib, network, step
 from experiments.bench.presets import DEFAULT_SECTIONS, SECTIONS, BenchPreset, bench_presets
 from experiments.bench.render import block_order, load_note, machine_line, update_benchmarks_text
-from experiments.bench.runner import child_main, run_section
+from experiments.bench.runner import child_main, run_section, worker_main
 from pcal_jax import io
 
 TASKS = {**step.TASKS, **knn.TASKS, **network.TASKS}
+WORKERS = {**step.WORKERS, **network.WORKERS}
 STUDIES = {**step.STUDIES, **knn.STUDIES, **network.STUDIES}
 
 
@@ -110,6 +115,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--child"]:
         return child_main(argv[1], TASKS)
+    if argv[:1] == ["--worker"]:
+        return worker_main(argv[1], WORKERS)
     args = _parser().parse_args(argv)
     use_repo_native_cache()  # the children build the native kernels once, as the sweep does
 

@@ -19,7 +19,7 @@ from experiments.bench import lib
 from experiments.bench.inputs import BRANCH_BIAS, network_functions, network_variables, rendered_batch
 from experiments.bench.presets import BenchPreset, task_preset, task_repeats
 from experiments.bench.render import errors, fmt_mb, fmt_s, options_text, render_each, speedup, succeeded, table
-from experiments.bench.runner import Section, one_task
+from experiments.bench.runner import Section, Worker, one_task
 from experiments.bench.timing import (block, compile_jitted, compile_lowered, interleaved_ab, median, median_time,
                                       step_options, xla_memory)
 from pcal_jax import convert
@@ -88,45 +88,67 @@ def task_network(task: Mapping[str, Any]) -> Dict[str, Any]:
     return {"variant": variant, "xla_flags": os.environ.get("XLA_FLAGS", ""), "rows": rows, "emitted": dict(kinds)}
 
 
-def task_torch(task: Mapping[str, Any]) -> Dict[str, Any]:
-    """PyTorch UNet (same weights as the Flax one) fwd and fwd+bwd, NCHW and channels_last."""
+TORCH_MISSING = "torch is not installed (pip install torch==2.13.0 for the CPU build)"
+
+
+def _torch_unet(preset: BenchPreset):
+    """(torch, the preset's UNet in PyTorch with non-trivial eval-mode BatchNorm statistics), or
+    None without torch (an optional extra)."""
     try:
         import torch  # lazy: torch is an optional extra
 
         from experiments.bench import torch_unet  # lazy: torch is an optional extra
     except ImportError:
-        return {"skipped": "torch is not installed (pip install torch==2.13.0 for the CPU build)"}
-    preset = task_preset(task)
-    model = model_lib.make_model(preset.model)
-    cfg = model.config
-    height, width = cfg.resolution
+        return None
     torch.manual_seed(0)
     # eval: BatchNorm with running statistics, as adaptation runs; non-trivial ones, so the
     # comparison with Flax exercises them.
-    net = torch_unet.randomize_batch_norm(torch_unet.torch_unet(cfg)).eval()
+    cfg = model_lib.make_model(preset.model).config
+    return torch, torch_unet.randomize_batch_norm(torch_unet.torch_unet(cfg)).eval()
+
+
+def _torch_calls(torch, net, x, layout: str):
+    """(fwd, fwdbwd) closures of ``net`` on ``x`` in ``layout`` (nchw | channels_last); the
+    gradient is of the summed output, as the Flax network-alone programs take it."""
+    fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
+    m, xin = net.to(memory_format=fmt), x.to(memory_format=fmt)
+
+    def fwd():
+        with torch.no_grad():
+            return m(xin)
+
+    def fwdbwd():
+        m.zero_grad(set_to_none=True)
+        out = m(xin).sum()
+        out.backward()
+        return out
+
+    return fwd, fwdbwd
+
+
+def _torch_input(torch, batch: int, resolution) -> Any:
+    return torch.rand(batch, 3, *resolution, generator=torch.Generator().manual_seed(1))
+
+
+def task_torch(task: Mapping[str, Any]) -> Dict[str, Any]:
+    """PyTorch UNet (same weights as the Flax one) fwd and fwd+bwd, NCHW and channels_last."""
+    preset = task_preset(task)
+    built = _torch_unet(preset)
+    if built is None:
+        return {"skipped": TORCH_MISSING}
+    torch, net = built
+    model = model_lib.make_model(preset.model)
+    cfg = model.config
+    height, width = cfg.resolution
     # Timings first, before JAX or the renderer (Embree's worker threads) have run in this
     # process: their idle thread pools otherwise compete with OpenMP's.
     repeats = task_repeats(task, preset, fewer=True)
     rows = []
-    gen = torch.Generator().manual_seed(1)
     for nb in task.get("batches", preset.torch_batches):
-        x = torch.rand(nb, 3, height, width, generator=gen)
+        x = _torch_input(torch, nb, cfg.resolution)
         for layout in ("nchw", "channels_last"):
-            fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
-            m, xin = net.to(memory_format=fmt), x.to(memory_format=fmt)
-
-            def fwd():
-                with torch.no_grad():
-                    return m(xin)
-
-            def fwdbwd():
-                m.zero_grad(set_to_none=True)
-                out = m(xin).sum()
-                out.backward()
-                return out
-
             row = {"batch": nb, "layout": layout}
-            for name, fn in (("fwd", fwd), ("fwdbwd", fwdbwd)):
+            for name, fn in zip(("fwd", "fwdbwd"), _torch_calls(torch, net, x, layout)):
                 fn()  # warm-up (oneDNN primitive creation)
                 times = []
                 for _ in range(repeats):
@@ -144,6 +166,33 @@ def task_torch(task: Mapping[str, Any]) -> Dict[str, Any]:
     return {"torch_version": torch.__version__, "threads": torch.get_num_threads(), "rows": rows,
             "max_abs_diff_vs_flax": float(np.max(np.abs(flax_out - torch_out))),
             "output_scale": float(np.max(np.abs(flax_out)))}
+
+
+def worker_torch(task: Mapping[str, Any]) -> Worker:
+    """A worker (``runner.run_interleaved``) timing the PyTorch UNet's fwd+bwd at ``task["batch"]``
+    (default: the preset's adaptation batch) in both layouts: timers ``torch:<layout>``.
+
+    Without torch it has no timers and its info says why."""
+    preset = task_preset(task)
+    built = _torch_unet(preset)
+    if built is None:
+        return Worker({}, {"skipped": TORCH_MISSING})
+    torch, net = built
+    batch = int(task.get("batch", lib.knobs(preset.adapt).batch_size))
+    x = _torch_input(torch, batch, model_lib.make_model(preset.model).config.resolution)
+    timers = {}
+    for layout in ("nchw", "channels_last"):
+        _, fwdbwd = _torch_calls(torch, net, x, layout)
+        fwdbwd()  # warm-up (oneDNN primitive creation)
+
+        def timer(fn=fwdbwd, layout=layout):
+            net.to(memory_format=torch.channels_last if layout == "channels_last" else torch.contiguous_format)
+            start = time.perf_counter()
+            fn()
+            return time.perf_counter() - start
+
+        timers[f"torch:{layout}"] = timer
+    return Worker(timers, {"torch_version": torch.__version__, "threads": torch.get_num_threads(), "batch": batch})
 
 
 def task_maxpool(task: Mapping[str, Any]) -> Dict[str, Any]:
@@ -201,14 +250,15 @@ def task_remat(task: Mapping[str, Any]) -> Dict[str, Any]:
 
     The loss sums the product of two predictions, the second on images scaled by a stop-gradient
     of the first (as ours' views depend on D̂), so both passes' activations meet at the loss. Each
-    pass is wrapped in ``jax.checkpoint`` with the policy (``none``: no checkpoint); compiled with
-    the preset's step options, timed alternately.
+    pass is wrapped in ``jax.checkpoint`` with the policy (``none``: no checkpoint; ``task["policies"]``,
+    default all three); compiled with the preset's step options (or the task's
+    ``compiler_options``), timed alternately.
     """
     bench = network_bench(task)
     height, width = bench.model.config.resolution
     stats = bench.variables["batch_stats"]
     nb = int(task.get("batch", lib.knobs(bench.preset.adapt).batch_size))
-    options = step_options(bench.preset.step_compiler_options)
+    options = step_options(task.get("compiler_options", bench.preset.step_compiler_options))
     rng = np.random.default_rng(0)
     images = jnp.asarray(rng.uniform(size=(2, nb, height, width, 3)).astype(np.float32))
 
@@ -217,6 +267,7 @@ def task_remat(task: Mapping[str, Any]) -> Dict[str, Any]:
 
     policies = {"none": None, "dots_saveable": jax.checkpoint_policies.dots_saveable,
                 "nothing_saveable": jax.checkpoint_policies.nothing_saveable}
+    policies = {name: policies[name] for name in task.get("policies", policies)}
     compiled, temp = {}, {}
     for name, policy in policies.items():
         fn = apply if policy is None else jax.checkpoint(apply, policy=policy)
@@ -233,6 +284,7 @@ def task_remat(task: Mapping[str, Any]) -> Dict[str, Any]:
             "time_s": {name: row[f"{name}_s"] for name in policies}, "rel_diff": row["rel_diff"]}
 
 
+WORKERS = {"torch": worker_torch}
 TASKS = {"network": task_network, "torch": task_torch, "maxpool": task_maxpool, "ynn": task_ynn,
          "remat": task_remat}
 

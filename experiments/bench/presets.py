@@ -8,7 +8,8 @@ from typing import Any, Dict, List, Optional, Tuple
 from experiments.bench import lib
 from experiments.configs import ALL_METHODS
 
-SECTIONS = ("step", "compile", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "maxpool", "ynn", "remat")
+SECTIONS = ("step", "compile", "knn", "scaling", "devices", "subsample", "adapt", "xla", "torch", "vs_torch", "maxpool",
+            "ynn", "remat")
 DEFAULT_SECTIONS = ("step", "knn")  # the blocks BENCHMARKS.md carries at the default preset
 
 

@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 import time
-from typing import Any, Dict, List, Mapping, Sequence, Tuple
+from typing import Any, Callable, Dict, List, Mapping, NamedTuple, Sequence, Tuple
 
 import jax
 import jax.numpy as jnp
@@ -21,7 +22,7 @@ from experiments.bench.presets import (augmented_samples, required_work, task_co
 from experiments.bench.profile import profile_breakdown
 from experiments.bench.render import (WORK_LABEL, errors, fmt_mb, fmt_s, options_text, speedup, succeeded, table,
                                       work_text)
-from experiments.bench.runner import Section
+from experiments.bench.runner import Section, Worker
 from experiments.bench.timing import (block, compare_outputs, compile_jitted, compile_lowered, device_peak_mb,
                                       interleaved_ab, median, peak_rss_mb,
                                       release_freed_heap, reset_peak_rss, running_peak_rss_mb, step_options, timed,
@@ -35,39 +36,70 @@ from pcal_jax.protocols import PROTOCOLS, run_protocol
 # ------------------------------------------------------------------------------ tasks
 
 
-def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
-    """One method's adapt_step (per branch), its required network work, optionally a profile."""
+class StepProgram(NamedTuple):
+    """A method's compiled ``adapt_step`` at a bench task's preset, and what calling it needs."""
+
+    method: Any
+    config: Any
+    knobs: Any
+    model: Any
+    compiled: Any
+    compile_s: float
+    options: Dict[str, Any]
+    batch: Any
+    key: Any
+    branches: Tuple[str, ...]
+    states: Dict[str, Any]  # branch -> adapter state; the first branch's is made before the compile
+    variables: Dict[str, Any]  # branch -> network variables
+    networks: Dict[str, str]  # branch -> what the network is (``inputs.step_network``)
+    rss_setup_mb: float  # peak RSS after the first state was made
+    branch_state: Callable[[str], Any]  # makes (and records) a later branch's state
+
+
+def step_program(task: Mapping[str, Any]) -> StepProgram:
+    """Compile ``task["method"]``'s step at the task's preset (one state per ``task["branches"]``
+    is made lazily by ``branch_state``, so the first branch's stepping peak holds one state)."""
     preset = task_preset(task)
     config = task_config(preset, task)
-    knobs = lib.knobs(config)
     method = lib.get_method(task["method"])
     model = make_model(preset.model)
+    height, width = model.config.resolution
+    knobs = lib.knobs(config)
+    branches = tuple(task.get("branches", ("none",)))
+    batch = step_batch(method, knobs.batch_size, height, width)
+    options = step_options(task.get("compiler_options", preset.step_compiler_options))
+    adapter = lib.make_adapter(method, model, config, compiler_options=options)
+    networks, variables, states = {}, {}, {}
+
+    def branch_state(br):
+        variables[br], networks[br] = step_network(model, preset.model, br)
+        states[br] = adapter.init(variables[br])
+        return states[br]
+
+    branch_state(branches[0])
+    rss_setup = peak_rss_mb()
+    key = jax.random.PRNGKey(0)
+    compiled, compile_s = compile_jitted(adapter.step, states[branches[0]], batch, key)
+    return StepProgram(method, config, knobs, model, compiled, compile_s, options, batch, key, branches, states,
+                       variables, networks, rss_setup, branch_state)
+
+
+def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
+    """One method's adapt_step (per branch), its required network work, optionally a profile."""
+    prog = step_program(task)
+    method, config, knobs, model = prog.method, prog.config, prog.knobs, prog.model
+    compiled, batch, key, branches, states = prog.compiled, prog.batch, prog.key, prog.branches, prog.states
     height, width = model.config.resolution
     b, n = knobs.batch_size, knobs.num_views
     # Views the step makes per image: 2·N_aug when ours/tent give each loss its own (views.per_loss).
     n_made = config.views.views_per_image if method.name in ("ours", "tent") else n
-    branches = tuple(task.get("branches", ("none",)))
-    repeats = task_repeats(task, preset)
-    batch = step_batch(method, b, height, width)
-    key = jax.random.PRNGKey(0)
-    options = step_options(task.get("compiler_options", preset.step_compiler_options))
-    adapter = lib.make_adapter(method, model, config, compiler_options=options)
-    # Branch states are made one at a time, so the first branch's stepping peak holds one state.
-    networks, variables = {}, {}
-
-    def branch_state(br):
-        variables[br], networks[br] = step_network(model, preset.model, br)
-        return adapter.init(variables[br])
-
-    states = {branches[0]: branch_state(branches[0])}
-    rss_setup = peak_rss_mb()
-
-    compiled, compile_s = compile_jitted(adapter.step, states[branches[0]], batch, key)
+    repeats = task_repeats(task, task_preset(task))
+    options = prog.options
     out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "views_per_loss": knobs.views_per_loss,
                            "network_dtype": knobs.network_dtype,
                            "M": knobs.num_points,
-                           "resolution": [height, width], "compile_s": compile_s, "compiler_options": options,
-                           "xla_memory": xla_memory(compiled), "rss_after_setup_mb": rss_setup,
+                           "resolution": [height, width], "compile_s": prog.compile_s, "compiler_options": options,
+                           "xla_memory": xla_memory(compiled), "rss_after_setup_mb": prog.rss_setup_mb,
                            "rss_after_compile_mb": peak_rss_mb()}
     logs = {}
     # Each branch's first call gets its own stepping peak (compiled program, states, batch, XLA's
@@ -76,7 +108,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     running_peaks = {}
     for br in branches:  # the first call after a compile is never timed
         if br not in states:
-            states[br] = branch_state(br)
+            prog.branch_state(br)
         running = reset_peak_rss()
         updated, step_logs = block(compiled(states[br], batch, key))
         if running:
@@ -84,7 +116,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
         del updated
         logs[br] = {k: float(v) for k, v in step_logs.items()}
     out["logs"] = logs
-    out["networks"] = networks
+    out["networks"] = prog.networks
     # The step's own peaks (before any network-alone function is compiled or run here).
     out["step_peak_rss_mb"] = max([out["rss_after_compile_mb"], peak_rss_mb(), *running_peaks.values()])
     if running_peaks:
@@ -97,9 +129,9 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     }
     unique = sorted({item for work in work_by_branch.values() for item in work})
     # The initial state's parameters, and its frozen reference's, are the first branch's variables.
-    params = variables[branches[0]]["params"]
+    params = prog.variables[branches[0]]["params"]
     # In the step's dtype: a bfloat16 step's overhead is over its network alone in bfloat16.
-    nets = network_functions(model, variables[branches[0]], dtype=knobs.network_dtype)
+    nets = network_functions(model, prog.variables[branches[0]], dtype=knobs.network_dtype)
     net_compiled, net_args = {}, {}
     rng = np.random.default_rng(0)
     for kind, nb in unique:
@@ -128,6 +160,37 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
         out["profile_ms"] = profile_breakdown(compiled, (states[br], batch, key), reps=1 if repeats <= 2 else 2)
     out["device_peak_mb"] = device_peak_mb()
     return out
+
+
+def worker_step(task: Mapping[str, Any]) -> Worker:
+    """A worker (``runner.run_interleaved``) timing a method's step per branch (timers
+    ``step:<branch>``) and the network's fwd+bwd at the step's batch under the step's XLA options
+    (``xla:fwdbwd``); each called once, untimed, first."""
+    prog = step_program(task)
+    logs = {}
+    for br in prog.branches:
+        if br not in prog.states:
+            prog.branch_state(br)
+        _, step_logs = block(prog.compiled(prog.states[br], prog.batch, prog.key))
+        logs[br] = {k: float(v) for k, v in step_logs.items()}
+    timers = {f"step:{br}": functools.partial(timed, prog.compiled, prog.states[br], prog.batch, prog.key)
+              for br in prog.branches}
+    b = prog.knobs.batch_size
+    height, width = prog.model.config.resolution
+    variables = prog.variables[prog.branches[0]]
+    images = jnp.asarray(np.random.default_rng(0).uniform(size=(b, height, width, 3)).astype(np.float32))
+    net = network_functions(prog.model, variables, dtype=prog.knobs.network_dtype)["fwdbwd"]
+    net_compiled, _ = compile_jitted(net, variables["params"], images, options=prog.options)
+    block(net_compiled(variables["params"], images))
+    timers["xla:fwdbwd"] = functools.partial(timed, net_compiled, variables["params"], images)
+    n_made = prog.config.views.views_per_image if prog.method.name in ("ours", "tent") else prog.knobs.num_views
+    work = {br: [f"{kind}@{nb}" for kind, nb in required_work(
+                prog.method.name, b, n_made, pseudo_label_rotations=prog.knobs.pseudo_label_rotations,
+                stretch_taken=logs[br].get("stretch_views", 0.0) > 0)] for br in prog.branches}
+    return Worker(timers, {"method": prog.method.name, "B": b, "N": prog.knobs.num_views,
+                           "resolution": [height, width], "compile_s": prog.compile_s,
+                           "compiler_options": prog.options, "logs": logs, "networks": prog.networks,
+                           "required_work": work, "network_dtype": prog.knobs.network_dtype})
 
 
 def _plain_step(method, preset, config, *, compiler_options=None):
@@ -253,6 +316,7 @@ def task_compile(task: Mapping[str, Any]) -> Dict[str, Any]:
 COMPILE_VARIANTS = (("O3", {"xla_backend_optimization_level": 3}), ("project", {}),
                     ("no fusion emitters", {"xla_cpu_use_fusion_emitters": False}))
 
+WORKERS = {"step": worker_step}
 TASKS = {"step": task_step, "devices": task_devices, "adapt": task_adapt, "compile": task_compile}
 
 # ------------------------------------------------------------------------------ plans
@@ -275,6 +339,12 @@ def plan_step(preset, methods, base):
             out.append(({**base, "kind": "step", "method": m, "branches": ["none", "stretch"],
                          "overrides": {"network_dtype": "bfloat16"}}, {}))
     return out
+
+
+def plan_vs_torch(preset, methods, base):
+    # ours' two branches and XLA's fwd+bwd in one worker, PyTorch's in the other, timed in turn.
+    return [({**base, "kind": "step", "method": "ours", "branches": ["none", "stretch"]}, {}),
+            ({**base, "kind": "torch"}, {})]
 
 
 def plan_scaling(preset, methods, base):
@@ -323,8 +393,7 @@ def _options_note(results: Sequence[Mapping[str, Any]]) -> str:
     if not used:
         return ""
     text = "; ".join(", ".join(f"`{k}={v}`" for k, v in json.loads(u).items()) for u in used)
-    return (f" Steps, and the network-alone programs they are compared with, compiled with the XLA options "
-            f"{text} (`adapt.make_adapter(compiler_options=...)`; `adapt.step_compiler_options()` when none is given).")
+    return f" Steps and their network-alone programs compiled with {text} (`adapt.step_compiler_options()`)."
 
 
 def render_step(results: Sequence[Mapping[str, Any]], preset) -> str:
@@ -352,9 +421,8 @@ def render_step(results: Sequence[Mapping[str, Any]], preset) -> str:
     text = (f"Batch B = {knobs.batch_size}, N_aug = {knobs.num_views}, M = {knobs.num_points} points per cloud, "
             f"kNN chunk {knobs.knn_chunk}; medians of {preset.repeats} calls after the first; network and step "
             f"timed interleaved in the same process. Samples per step: B·(1 + N_aug) for ours/tent/photometric, "
-            f"B otherwise. Peak RSS of the child: *stepping*, the high-water mark of the branch's first call, the "
-            f"compiler's freed heap returned first (`bench.timing.reset_peak_rss`); *with compile*, including the "
-            f"compiler's; XLA temp: the step's temporary buffers."
+            f"B otherwise. Peak RSS: *stepping*, the branch's first call (the compiler's freed heap returned "
+            f"first); *with compile*, the compiler's included; XLA temp: the step's temporary buffers."
             + _networks_note(ok)
             + _options_note(ok) + "\n\n" + table(header, rows))
     nets = [r for r in ok if r.get("network_s")]
@@ -381,6 +449,49 @@ def render_step(results: Sequence[Mapping[str, Any]], preset) -> str:
                  f"exceed the wall time when thunks run concurrently):\n\n"
                  + table(["part", "time / call", "share"], prow))
     return text + errors(results)
+
+
+def _round_ratios(num: Sequence[float], den: Sequence[float], factor: float = 1.0) -> str:
+    """Median and range over rounds of num[r] / (factor · den[r]), e.g. ``0.93 (0.90–0.97)``."""
+    ratios = np.asarray(num, np.float64) / (factor * np.asarray(den, np.float64))
+    return f"{np.median(ratios):.2f} ({ratios.min():.2f}–{ratios.max():.2f})"
+
+
+def render_vs_torch(results, preset) -> str:
+    ok = succeeded(results)
+    steps = [r for r in ok if "step:none" in r.get("times", {})]
+    torch_runs = [r for r in ok if r.get("task", {}).get("kind") == "torch"]
+    if not steps or not torch_runs:
+        return "Not measured." + "".join(f" {r['skipped']}." for r in ok if r.get("skipped")) + errors(results)
+    step, torch = steps[0], torch_runs[0]
+    st, tt = step["times"], torch["times"]
+    if not tt:
+        return f"Not measured: {torch.get('skipped', 'no PyTorch timers')}." + errors(results)
+    layout = min(tt, key=lambda name: median(tt[name]))  # the faster layout, by its median
+    ref = tt[layout]
+    rounds = len(ref)
+    rows = []
+    for br in step["required_work"]:
+        taken = step["logs"][br].get("stretch_views", 0.0) > 0
+        ts = st[f"step:{br}"]
+        rows.append([f"{step['method']} step (stretch {'taken' if taken else 'not taken'})",
+                     work_text(step["required_work"][br]), fmt_s(median(ts)), _round_ratios(ts, ref, 2.0),
+                     _round_ratios(ts, st["xla:fwdbwd"], 2.0)])
+    b = step["B"]
+    rows.append([f"XLA fwd+bwd({b}), the step's options", "—", fmt_s(median(st["xla:fwdbwd"])),
+                 _round_ratios(st["xla:fwdbwd"], ref, 2.0), "0.50"])
+    for name in tt:
+        rows.append([f"oneDNN fwd+bwd({torch['batch']}), {name.split(':')[1]}", "—", fmt_s(median(tt[name])),
+                     _round_ratios(tt[name], ref, 2.0), _round_ratios(tt[name], st["xla:fwdbwd"], 2.0)])
+    return (f"`{step['method']}`'s step (B = {b}, N_aug = {step['N']}, {step['resolution'][0]}×"
+            f"{step['resolution'][1]}) and the UNet's fwd+bwd in PyTorch {torch['torch_version']} "
+            f"({torch['threads']} threads, eval BatchNorm), two live processes timed in turn: {rounds} "
+            f"round{'s' if rounds != 1 else ''} of one call each (`bench.runner.run_interleaved`). Ratios are "
+            f"taken within a round; median (range) over rounds. Reference: oneDNN's faster layout, "
+            f"{layout.split(':')[1]}.\n\n"
+            + table(["measured", "required network work", "time (median)", "/ (2 × oneDNN fwd+bwd)",
+                     "/ (2 × XLA fwd+bwd)"], rows)
+            + errors(results))
 
 
 def render_scaling(results, preset) -> str:
@@ -466,6 +577,8 @@ STUDIES = {
     "step": Section("adapt_step per method, the network alone, overhead", plan_step, render_step),
     "compile": Section("compile time and step time under XLA options", plan_compile, render_compile),
     "scaling": Section("scaling with batch size and N_aug", plan_scaling, render_scaling),
+    "vs_torch": Section("the step beside PyTorch/oneDNN's forward+backward, timed in turn", plan_vs_torch,
+                        render_vs_torch, interleaved=True),
     "devices": Section("data-parallel scaling (jax.sharding)", plan_devices, render_devices),
     "adapt": Section("adapted MAE vs M", plan_adapt, render_adapt),
 }
