@@ -192,17 +192,19 @@ def test_vs_torch_ratios_are_taken_within_each_round():
                    "resolution": [16, 32], "networks": {"none": "random init"},
                    "logs": {"none": {"stretch_views": 0.0}, "stretch": {"stretch_views": 8.0}},
                    "required_work": {"none": ["fwdbwd@4", "fwdbwd@4"], "stretch": ["fwdbwd@4", "fwdbwd@4", "ref@8"]},
-                   "times": {"step:none": [10.0, 24.0, 11.0], "step:stretch": [13.0, 26.0, 14.0],
+                   "fwdbwd_flops": 2e11, "times": {"step:none": [10.0, 24.0, 11.0], "step:stretch": [13.0, 26.0, 14.0],
                              "xla:fwdbwd": [4.0, 10.0, 5.0]}}
     torch_result = {"task": {"kind": "torch"}, "torch_version": "x", "threads": 2, "batch": 4,
                     "times": {"torch:nchw": [5.0, 10.0, 5.5], "torch:channels_last": [6.0, 12.0, 6.0]}}
     text = step.render_vs_torch([step_result, torch_result], presets.bench_presets()["smoke"])
     assert "faster layout, nchw" in text
     # Not taken: 10/10, 24/20, 11/11 -> median 1.00, range 1.00-1.20; over XLA: 1.25, 1.20, 1.10.
-    assert "| ours step (stretch not taken) | 2×fwd+bwd(4) | 11.0 s | 1.00 (1.00–1.20) | 1.20 (1.10–1.25) |" in text
+    assert "| ours step (stretch not taken) | 2×fwd+bwd(4) | 11.0 s | — | 1.00 (1.00–1.20) | 1.20 (1.10–1.25) |" in text
     assert "| ours step (stretch taken) |" in text and "1.30 (1.27–1.30)" in text
     # XLA's network over oneDNN's: 4/5, 10/10, 5/5.5 -> 0.4, 0.5, 0.4545 (with the factor 2).
-    assert "| XLA fwd+bwd(4), the step's options | — | 5.00 s | 0.45 (0.40–0.50) | 0.50 |" in text
+    # 200 GFLOP over the medians: XLA 5 s -> 40 GFLOP/s; oneDNN nchw 5.5 s -> 36.
+    assert "| XLA fwd+bwd(4), the step's options | — | 5.00 s | 40 | 0.45 (0.40–0.50) | 0.50 |" in text
+    assert "| oneDNN fwd+bwd(4), nchw | — | 5.50 s | 36 | 0.50 (0.50–0.50) |" in text
 
 
 # ------------------------------------------------------------------- data parallel

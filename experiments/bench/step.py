@@ -26,7 +26,7 @@ from experiments.bench.runner import Section, Worker
 from experiments.bench.timing import (block, compare_outputs, compile_jitted, compile_lowered, device_peak_mb,
                                       interleaved_ab, median, peak_rss_mb,
                                       release_freed_heap, reset_peak_rss, running_peak_rss_mb, step_options, timed,
-                                      xla_memory)
+                                      xla_flops, xla_memory)
 from pcal_jax import metrics
 from pcal_jax.adapt import make_predict
 from pcal_jax.data import DATA_PRESETS, load_split
@@ -190,7 +190,8 @@ def worker_step(task: Mapping[str, Any]) -> Worker:
     return Worker(timers, {"method": prog.method.name, "B": b, "N": prog.knobs.num_views,
                            "resolution": [height, width], "compile_s": prog.compile_s,
                            "compiler_options": prog.options, "logs": logs, "networks": prog.networks,
-                           "required_work": work, "network_dtype": prog.knobs.network_dtype})
+                           "required_work": work, "network_dtype": prog.knobs.network_dtype,
+                           "fwdbwd_flops": xla_flops(net_compiled)})
 
 
 def _plain_step(method, preset, config, *, compiler_options=None):
@@ -470,26 +471,32 @@ def render_vs_torch(results, preset) -> str:
     layout = min(tt, key=lambda name: median(tt[name]))  # the faster layout, by its median
     ref = tt[layout]
     rounds = len(ref)
+    flops = step.get("fwdbwd_flops")
+
+    def gflops(ts):  # the fwd+bwd's achieved rate, by XLA's count of its operations (the same work in both)
+        return f"{flops / median(ts) / 1e9:.0f}" if flops else "—"
+
     rows = []
     for br in step["required_work"]:
         taken = step["logs"][br].get("stretch_views", 0.0) > 0
         ts = st[f"step:{br}"]
         rows.append([f"{step['method']} step (stretch {'taken' if taken else 'not taken'})",
-                     work_text(step["required_work"][br]), fmt_s(median(ts)), _round_ratios(ts, ref, 2.0),
+                     work_text(step["required_work"][br]), fmt_s(median(ts)), "—", _round_ratios(ts, ref, 2.0),
                      _round_ratios(ts, st["xla:fwdbwd"], 2.0)])
     b = step["B"]
     rows.append([f"XLA fwd+bwd({b}), the step's options", "—", fmt_s(median(st["xla:fwdbwd"])),
-                 _round_ratios(st["xla:fwdbwd"], ref, 2.0), "0.50"])
+                 gflops(st["xla:fwdbwd"]), _round_ratios(st["xla:fwdbwd"], ref, 2.0), "0.50"])
     for name in tt:
         rows.append([f"oneDNN fwd+bwd({torch['batch']}), {name.split(':')[1]}", "—", fmt_s(median(tt[name])),
-                     _round_ratios(tt[name], ref, 2.0), _round_ratios(tt[name], st["xla:fwdbwd"], 2.0)])
+                     gflops(tt[name]), _round_ratios(tt[name], ref, 2.0), _round_ratios(tt[name], st["xla:fwdbwd"], 2.0)])
     return (f"`{step['method']}`'s step (B = {b}, N_aug = {step['N']}, {step['resolution'][0]}×"
             f"{step['resolution'][1]}) and the UNet's fwd+bwd in PyTorch {torch['torch_version']} "
             f"({torch['threads']} threads, eval BatchNorm), two live processes timed in turn: {rounds} "
             f"round{'s' if rounds != 1 else ''} of one call each (`bench.runner.run_interleaved`). Ratios are "
             f"taken within a round; median (range) over rounds. Reference: oneDNN's faster layout, "
-            f"{layout.split(':')[1]}.\n\n"
-            + table(["measured", "required network work", "time (median)", "/ (2 × oneDNN fwd+bwd)",
+            f"{layout.split(':')[1]}. GFLOP/s: XLA's count of the fwd+bwd"
+            + (f" ({step['fwdbwd_flops'] / 1e9:.0f} GFLOP)" if flops else "") + " over its median time.\n\n"
+            + table(["measured", "required network work", "time (median)", "GFLOP/s", "/ (2 × oneDNN fwd+bwd)",
                      "/ (2 × XLA fwd+bwd)"], rows)
             + errors(results))
 

@@ -148,6 +148,19 @@ def xla_memory(compiled) -> Dict[str, float]:
             "out_mb": mb(stats.output_size_in_bytes)}
 
 
+def xla_flops(compiled) -> Optional[float]:
+    """XLA's count of a compiled executable's floating-point operations (its cost analysis), or
+    None where the backend does not report one."""
+    try:
+        cost = compiled.cost_analysis()
+    except Exception:  # some backends do not report it
+        return None
+    if isinstance(cost, (list, tuple)):  # older jaxlibs: one dict per program
+        cost = cost[0] if cost else None
+    flops = (cost or {}).get("flops")
+    return float(flops) if flops and flops > 0 else None
+
+
 def device_peak_mb() -> Optional[float]:
     device = jax.devices()[0]
     stats = device.memory_stats() if hasattr(device, "memory_stats") else None
