@@ -15,15 +15,17 @@ import json
 import sys
 from collections import defaultdict
 from pathlib import Path
-from typing import Dict, Iterable, List, Mapping, Sequence
+from typing import Dict, Iterable, List, Mapping, Sequence, Tuple
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from experiments.configs import COLUMNS, ONLINE_SHIFTS, VARIANTS
-from experiments.stats import Interval, paired_bootstrap, room_means
+from experiments.stats import (Interval, paired_bootstrap, percentile_interval, resample_counts, room_means,
+                               room_weights)
 from pcal_jax import io
 from pcal_jax.methods import METHODS
+from pcal_jax.shifts import SHIFTS
 from pcal_jax.metrics import METRIC_NAMES
 
 PAPER_CSV = Path(__file__).resolve().parent / "paper" / "depth_tables.csv"
@@ -185,7 +187,9 @@ def dataset_records(records: Sequence[Mapping], name: str) -> List[dict]:
             continue
         rooms = set(part["rooms"])
         out.append({**r, **{m: part[m] for m in METRIC_NAMES}, "num_images": part["num_images"],
-                    "scene_mae": {k: v for k, v in (r.get("scene_mae") or {}).items() if k in rooms}})
+                    "scene_mae": {k: v for k, v in (r.get("scene_mae") or {}).items() if k in rooms},
+                    **({"scene_images": {k: v for k, v in r["scene_images"].items() if k in rooms}}
+                       if "scene_images" in r else {})})
     return out
 
 
@@ -218,6 +222,24 @@ def _spearman_rho(a: Sequence[float], b: Sequence[float]) -> float:
     return float(np.sum(ra * rb) / denominator) if denominator > 0 else float("nan")
 
 
+def _agreement(maes: Mapping[tuple, Mapping[str, float]], paper: Mapping) -> Tuple[Dict[tuple, float], float]:
+    """(τ per setting, ρ) of per-setting method MAEs ``{(protocol, shift): {method: MAE}}`` against
+    the paper's rows: τ between the methods' MAEs in each setting with ≥ 3 methods in both; ρ
+    between ours' relative MAE change vs no adaptation here and there, across settings (≥ 3)."""
+    taus, here, there = {}, [], []
+    for key, rows in maes.items():
+        theirs = paper.get(key)
+        if not theirs:
+            continue
+        common = [m for m in rows if m in theirs]
+        if len(common) >= 3:
+            taus[key] = _kendall_tau([rows[m] for m in common], [theirs[m]["MAE"] for m in common])
+        if all(m in rows and m in theirs for m in ("ours", "no_adaptation")):
+            here.append(rows["ours"] / rows["no_adaptation"] - 1)
+            there.append(theirs["ours"]["MAE"] / theirs["no_adaptation"]["MAE"] - 1)
+    return taus, (_spearman_rho(here, there) if len(here) >= 3 else float("nan"))
+
+
 def paper_agreement(records: Sequence[Mapping], dataset: str = "aggregated") -> dict | None:
     """How far our results follow the paper's on ``dataset``'s tables (issue 17's bar).
 
@@ -226,22 +248,88 @@ def paper_agreement(records: Sequence[Mapping], dataset: str = "aggregated") -> 
     MAE change vs no adaptation here and in the paper across the settings}`` or None when no
     setting is in both.
     """
-    ours, paper = _mean_over_seeds(records), load_paper_rows(PAPER_DATASETS.get(dataset, dataset))
-    taus, here, there = {}, [], []
-    for key, rows in ours.items():
-        theirs = paper.get(key)
-        if not theirs:
-            continue
-        common = [m for m in rows if m in theirs]
-        if len(common) >= 3:
-            taus[key] = _kendall_tau([rows[m]["MAE"] for m in common], [theirs[m]["MAE"] for m in common])
-        if all(m in rows and m in theirs for m in ("ours", "no_adaptation")):
-            here.append(rows["ours"]["MAE"] / rows["no_adaptation"]["MAE"] - 1)
-            there.append(theirs["ours"]["MAE"] / theirs["no_adaptation"]["MAE"] - 1)
+    ours = _mean_over_seeds(records)
+    maes = {key: {m: row["MAE"] for m, row in rows.items()} for key, rows in ours.items()}
+    taus, rho = _agreement(maes, load_paper_rows(PAPER_DATASETS.get(dataset, dataset)))
     if not taus:
         return None
     return {"kendall_tau": float(np.nanmean(list(taus.values()))), "settings": len(taus), "per_setting": taus,
-            "spearman_rho": _spearman_rho(here, there) if len(here) >= 3 else float("nan")}
+            "spearman_rho": rho}
+
+
+def resampled_mae(per_room: Mapping[str, float], rooms: Sequence[str], weights: np.ndarray,
+                  counts: np.ndarray) -> np.ndarray:
+    """(R,) a method's MAE in each bootstrap resample: the mean of ``per_room[room]`` over ``rooms``
+    (n,) weighted by each room's draws ``counts`` (R, n) times its ``weights`` (n,) (its images).
+    A room absent from ``per_room`` weighs nothing; NaN where nothing drawn is present."""
+    present = np.asarray([room in per_room for room in rooms], np.float64)
+    mae = np.asarray([per_room.get(room, 0.0) for room in rooms], np.float64)
+    drawn = np.asarray(counts, np.float64) * (np.asarray(weights, np.float64) * present)
+    total = drawn.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, drawn @ mae / np.where(total > 0, total, 1.0), np.nan)
+
+
+def agreement_intervals(records: Sequence[Mapping], dataset: str = "aggregated", *, level: float = 0.95,
+                        num_resamples: int = 1000, seed: int = 0) -> dict | None:
+    """Room-bootstrap ``level`` intervals of ``paper_agreement``'s τ and ρ: how much of the bar's
+    figures the rooms drawn decide.
+
+    Rooms are resampled with replacement within each target data set (each keeps its number of
+    rooms, as the benchmark's design fixes it), the same draw for every method and for every
+    setting on the same split (the target split's shifts and protocols share rooms:
+    ``shifts.SHIFTS``), an independent draw per split. A resample's MAE of a method in a setting is the mean of its
+    drawn rooms' MAEs (seeds averaged per room) weighted by their images (``scene_images``), so
+    the draw of every room once is the pooled MAE ``paper_agreement`` ranks; records without
+    image counts (older sweeps) weigh rooms equally (``"weighted_by": "rooms"``).
+
+    Returns ``{"kendall_tau": (low, high), "spearman_rho": (low, high), "resamples": n,
+    "weighted_by": "images" | "rooms"}``, or None without per-room values or paper settings.
+    """
+    paper = load_paper_rows(PAPER_DATASETS.get(dataset, dataset))
+    groups: Dict[tuple, Dict[str, List[Mapping]]] = defaultdict(lambda: defaultdict(list))
+    for r in records:
+        if (r["protocol"], r["shift"]) in paper:
+            groups[(r["protocol"], r["shift"])][r["method"]].append(r)
+    values: Dict[tuple, Dict[str, dict]] = {}  # key -> method -> {room: MAE}
+    weights: Dict[tuple, dict] = {}  # key -> {room: images}
+    for key, by_method in groups.items():
+        values[key] = {m: room_means(rs) for m, rs in by_method.items()}
+        if any(not v for v in values[key].values()):
+            return None  # an older sweep: no per-room values
+        weights[key] = room_weights([r for rs in by_method.values() for r in rs])
+    if not values:
+        return None
+    weighted = all(weights.values())
+    by_split: Dict[str, List[tuple]] = defaultdict(list)
+    for key in values:
+        by_split[SHIFTS[key[1]].split if key[1] in SHIFTS else key[1]].append(key)
+    # Each target data set keeps its number of rooms in every resample (the design fixes the mix).
+    stratum = {room: name for r in records for name, part in (r.get("per_dataset") or {}).items()
+               for room in part["rooms"]}
+    rng = np.random.default_rng(seed)
+    maes: List[Dict[tuple, Dict[str, float]]] = [{} for _ in range(num_resamples)]
+    for keys in by_split.values():
+        rooms = sorted({room for key in keys for per_room in values[key].values() for room in per_room})
+        counts = np.zeros((num_resamples, len(rooms)))
+        for name in sorted({stratum.get(room, "") for room in rooms}):
+            columns = [i for i, room in enumerate(rooms) if stratum.get(room, "") == name]
+            counts[:, columns] = resample_counts(len(columns), num_resamples, rng)
+        for key in keys:
+            w = np.asarray([weights[key].get(room, 0) if weighted else 1 for room in rooms], np.float64)
+            for method, per_room in values[key].items():
+                resampled = resampled_mae(per_room, rooms, w, counts)
+                for r in range(num_resamples):
+                    maes[r].setdefault(key, {})[method] = float(resampled[r])
+    taus, rhos = [], []
+    for per_setting in maes:
+        per_setting = {k: {m: v for m, v in rows.items() if np.isfinite(v)} for k, rows in per_setting.items()}
+        tau, rho = _agreement(per_setting, paper)
+        defined = [v for v in tau.values() if np.isfinite(v)]  # τ is undefined where a resample ties every method
+        taus.append(float(np.mean(defined)) if defined else float("nan"))
+        rhos.append(rho)
+    return {"kendall_tau": percentile_interval(taus, level), "spearman_rho": percentile_interval(rhos, level),
+            "resamples": num_resamples, "weighted_by": "images" if weighted else "rooms"}
 
 
 def _setting_tables(records: Sequence[Mapping], paper: Mapping, paper_label: str, heading: str) -> List[str]:
@@ -300,9 +388,18 @@ def _verdict(records: Sequence[Mapping], dataset: str) -> str:
             f"non-oracle method in {best[0]}/{best[2]} as measured{sig[1]}.")
     agreement = paper_agreement(records, dataset)
     if agreement is not None:
+        spread = agreement_intervals(records, dataset)
+        tau_ci = rho_ci = ""
+        if spread is not None:
+            tau_ci = " ({:.2f} to {:.2f})".format(*spread["kendall_tau"])
+            rho_ci = " ({:.2f} to {:.2f})".format(*spread["spearman_rho"])
         text += (f" Agreement with the paper's tables ({_PAPER_LABELS.get(dataset, dataset)}): method ranking per "
-                 f"setting, mean Kendall τ = {agreement['kendall_tau']:.2f} over {agreement['settings']} settings; "
-                 f"ours' relative MAE change across settings, Spearman ρ = {agreement['spearman_rho']:.2f}.")
+                 f"setting, mean Kendall τ = {agreement['kendall_tau']:.2f}{tau_ci} over {agreement['settings']} "
+                 f"settings; ours' relative MAE change across settings, Spearman ρ = "
+                 f"{agreement['spearman_rho']:.2f}{rho_ci}")
+        text += (f"; in brackets, 95 % intervals over {spread['resamples']} resamples of the rooms "
+                 f"({'image-weighted' if spread['weighted_by'] == 'images' else 'rooms weighted equally'}; "
+                 f"`report.agreement_intervals`)." if spread is not None else ".")
     return text
 
 

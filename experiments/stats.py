@@ -12,7 +12,7 @@ from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["Interval", "paired_bootstrap", "room_means"]
+__all__ = ["Interval", "paired_bootstrap", "percentile_interval", "resample_counts", "room_means", "room_weights"]
 
 
 class Interval(NamedTuple):
@@ -41,10 +41,8 @@ def paired_bootstrap(a: Sequence[float], b: Sequence[float], *, level: float = 0
         raise ValueError(f"level must lie in (0, 1), got {level}")
     diff = a - b
     picks = np.random.default_rng(seed).integers(0, len(diff), size=(num_resamples, len(diff)))
-    means = diff[picks].mean(axis=1)
-    tail = 100 * (1 - level) / 2
-    low, high = np.percentile(means, [tail, 100 - tail])
-    return Interval(float(diff.mean()), float(low), float(high))
+    low, high = percentile_interval(diff[picks].mean(axis=1), level)
+    return Interval(float(diff.mean()), low, high)
 
 
 def room_means(records: Sequence[Mapping]) -> dict:
@@ -59,3 +57,32 @@ def room_means(records: Sequence[Mapping]) -> dict:
         for room, value in record["scene_mae"].items():
             per_room.setdefault(room, []).append(value)
     return {room: float(np.mean(values)) for room, values in sorted(per_room.items())}
+
+
+def room_weights(records: Sequence[Mapping]) -> dict:
+    """Per-room evaluated images ``{room: n}`` from the records' ``scene_images`` (the same in every
+    seed of a cell), or {} when a record carries none (results of an older sweep)."""
+    if not records or any("scene_images" not in r for r in records):
+        return {}
+    return {room: int(n) for room, n in sorted(records[0]["scene_images"].items())}
+
+
+def resample_counts(num_rooms: int, num_resamples: int, rng: np.random.Generator) -> np.ndarray:
+    """(num_resamples, num_rooms) int: how often each room is drawn in each bootstrap resample
+    (rooms drawn with replacement, ``num_rooms`` draws per resample)."""
+    picks = rng.integers(0, num_rooms, size=(num_resamples, num_rooms))
+    counts = np.zeros((num_resamples, num_rooms), np.int64)
+    np.add.at(counts, (np.arange(num_resamples)[:, None], picks), 1)
+    return counts
+
+
+def percentile_interval(values: Sequence[float], level: float = 0.95) -> tuple:
+    """(low, high) percentile interval of a bootstrap distribution, NaNs (undefined resamples) dropped;
+    (nan, nan) when none is defined."""
+    values = np.asarray(values, np.float64)
+    values = values[np.isfinite(values)]
+    if not len(values):
+        return float("nan"), float("nan")
+    tail = 100 * (1 - level) / 2
+    low, high = np.percentile(values, [tail, 100 - tail])
+    return float(low), float(high)

@@ -263,6 +263,8 @@ class Runner:
         # Rooms of another data seed are other rooms: their keys say which.
         prefix = f"data{cell.data_seed}:" if cell.data_seed else ""
         scene_mae = {f"{prefix}{room}": float(image_mae[rooms == room].mean()) for room in np.unique(rooms)}
+        # Its images: the weights that make the rooms' MAEs the cell's pooled one (report.agreement_intervals).
+        scene_images = {f"{prefix}{room}": int(np.sum(rooms == room)) for room in np.unique(rooms)}
         # Each target data set on its own (the paper's per-data-set tables); the cell's own
         # metrics pool every image, as the paper's aggregated tables do.
         per_dataset = {}
@@ -282,6 +284,7 @@ class Runner:
             "num_images": scores["num_images"],
             "num_scenes": int(len(np.unique(split.scene_ids))),
             "scene_mae": scene_mae,
+            "scene_images": scene_images,
             "per_dataset": per_dataset,
             "steps": len(result.logs),
             "skipped_updates": int(result.state.skipped),

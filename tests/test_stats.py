@@ -3,7 +3,9 @@
 import numpy as np
 import pytest
 
-from experiments.stats import paired_bootstrap, room_means
+from experiments import report
+from experiments.stats import paired_bootstrap, resample_counts, room_means, room_weights
+from pcal_jax.metrics import METRIC_NAMES
 
 
 def test_identical_methods_give_an_interval_around_zero():
@@ -58,3 +60,75 @@ def test_rank_agreement_matches_scipy():
         np.testing.assert_allclose(_kendall_tau(a, b), scipy_stats.kendalltau(a, b).statistic, atol=1e-12)
         np.testing.assert_allclose(_spearman_rho(a, b), scipy_stats.spearmanr(a, b).statistic, atol=1e-12)
     assert _kendall_tau([1, 2, 3], [3, 2, 1]) == -1.0
+
+
+# ------------------------------------------------------------------ the bar's figures over rooms
+
+SETTINGS = [("online", "dataset_shift"), ("online", "low_light"), ("online", "white_balance")]
+
+
+def _records(rooms, *, images=None, datasets=None):
+    """Cells of three target-split settings whose rooms' MAEs are ``rooms[room](paper MAE) -> MAE``."""
+    paper = report.load_paper_rows("aggregated")
+    records = []
+    for key in SETTINGS:
+        for method, row in paper[key].items():
+            scene = {room: float(f(row["MAE"])) for room, f in rooms.items()}
+            pooled = float(np.mean(list(scene.values())))
+            record = {"protocol": key[0], "shift": key[1], "method": method, **{m: pooled for m in METRIC_NAMES},
+                      "num_images": 10, "scene_mae": scene}
+            if images is not None:
+                record["scene_images"] = images
+            if datasets is not None:
+                record["per_dataset"] = {name: {"rooms": [room]} for room, name in datasets.items()}
+            records.append(record)
+    return records
+
+
+AGREES = lambda mae: mae  # noqa: E731  (the paper's own values: τ = ρ = 1)
+REVERSED = lambda mae: 2.0 - mae  # noqa: E731  (every setting's ranking reversed: τ = -1)
+
+
+def test_two_rooms_that_disagree_span_the_whole_tau_range():
+    # Resamples of 2 rooms: AA (p = 1/4, τ = 1), BB (1/4, τ = -1), AB (1/2): the 95 % interval is (-1, 1).
+    spread = report.agreement_intervals(_records({"a": AGREES, "b": REVERSED}))
+    assert spread["kendall_tau"] == (-1.0, 1.0) and spread["weighted_by"] == "rooms"
+    assert spread["spearman_rho"][1] == 1.0  # AA: ours' relative changes are the paper's
+
+
+def test_each_target_data_set_keeps_its_rooms_in_every_resample():
+    # One room per data set: every stratified resample is the sample itself, so the interval is the point.
+    # Pooled, (m + 3 - 2m) / 2 reverses every ranking: τ = -1; unstratified draws would reach +1 (room a twice).
+    records = _records({"a": AGREES, "b": lambda m: 3 - 2 * m}, datasets={"a": "stanford", "b": "omniscenes"})
+    assert report.paper_agreement(records)["kendall_tau"] == pytest.approx(-1.0)
+    assert report.agreement_intervals(records)["kendall_tau"] == pytest.approx((-1.0, -1.0))
+
+
+def test_identical_rooms_give_the_point_estimate():
+    records = _records({"a": lambda m: m * m, "b": lambda m: m * m, "c": lambda m: m * m}, images={"a": 1, "b": 2, "c": 3})
+    point = report.paper_agreement(records)
+    spread = report.agreement_intervals(records)
+    assert spread["weighted_by"] == "images"
+    assert spread["kendall_tau"] == pytest.approx((point["kendall_tau"],) * 2)
+    assert spread["spearman_rho"] == pytest.approx((point["spearman_rho"],) * 2)
+
+
+def test_a_resample_weighs_each_room_by_its_draws_and_images():
+    per_room = {"a": 1.0, "b": 2.0}
+    rooms, images = ["a", "b", "c"], np.asarray([1.0, 3.0, 5.0])  # "c": not evaluated for this method
+    counts = np.asarray([[1, 1, 1], [2, 0, 0], [0, 2, 1], [0, 0, 3]])
+    got = report.resampled_mae(per_room, rooms, images, counts)
+    np.testing.assert_allclose(got[:3], [(1 + 3 * 2) / 4, 1.0, 2.0])
+    assert np.isnan(got[3])
+
+
+def test_resample_counts_draw_every_room_count_times():
+    counts = resample_counts(5, 200, np.random.default_rng(0))
+    assert counts.shape == (200, 5) and (counts.sum(axis=1) == 5).all() and (counts >= 0).all()
+    assert 0.8 < counts.mean(axis=0).min() <= counts.mean(axis=0).max() < 1.2  # each room 1 draw on average
+
+
+def test_older_records_without_rooms_or_images():
+    records = _records({"a": AGREES, "b": REVERSED})
+    assert room_weights(records) == {}
+    assert report.agreement_intervals([{k: v for k, v in r.items() if k != "scene_mae"} for r in records]) is None

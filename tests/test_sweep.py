@@ -57,6 +57,11 @@ def test_smoke_preset_end_to_end(smoke_run):
     assert "ΔMAE vs no adaptation [95 % CI]" in tables and "settings as measured" in tables
     for r in records:
         assert r["scene_mae"] and all(v >= 0 for v in r["scene_mae"].values())
+        # Per-room images: the weights under which the rooms' MAEs are the cell's pooled MAE.
+        images = r["scene_images"]
+        assert images.keys() == r["scene_mae"].keys() and sum(images.values()) == r["num_images"]
+        np.testing.assert_allclose(sum(images[k] * r["scene_mae"][k] for k in images) / r["num_images"], r["MAE"],
+                                   rtol=1e-6)
         # Each target data set on its own; the cell's metrics pool their images.
         parts = r["per_dataset"]
         assert set(parts) == {"stanford", "omniscenes"}
@@ -67,6 +72,7 @@ def test_smoke_preset_end_to_end(smoke_run):
     for name in ("stanford", "omniscenes"):
         assert f"## {name} · online · dataset_shift" in tables
     assert tables.count("mean Kendall τ") == 3  # aggregated, then each target
+    assert tables.count("95 % intervals over 1000 resamples of the rooms (image-weighted") == 3
     for png in [out / "mae_per_shift.png", out / "qualitative_online_gamma.png"]:
         assert png.read_bytes()[:8] == PNG, png
 
