@@ -245,16 +245,35 @@ def paper_agreement(records: Sequence[Mapping], dataset: str = "aggregated") -> 
 
     Returns ``{"kendall_tau": mean over settings of τ between the methods' MAE here and in the
     paper, "settings": n, "per_setting": {key: τ}, "spearman_rho": ρ between ours' relative
-    MAE change vs no adaptation here and in the paper across the settings}`` or None when no
-    setting is in both.
+    MAE change vs no adaptation here and in the paper across the settings, "beats_none": (here,
+    paper, pairs) (``_beats_none``)}`` or None when no setting is in both.
     """
     ours = _mean_over_seeds(records)
     maes = {key: {m: row["MAE"] for m, row in rows.items()} for key, rows in ours.items()}
-    taus, rho = _agreement(maes, load_paper_rows(PAPER_DATASETS.get(dataset, dataset)))
+    paper = load_paper_rows(PAPER_DATASETS.get(dataset, dataset))
+    taus, rho = _agreement(maes, paper)
     if not taus:
         return None
     return {"kendall_tau": float(np.nanmean(list(taus.values()))), "settings": len(taus), "per_setting": taus,
-            "spearman_rho": rho}
+            "spearman_rho": rho, "beats_none": _beats_none(maes, paper)}
+
+
+def _beats_none(maes: Mapping[tuple, Mapping[str, float]], paper: Mapping) -> Tuple[int, int, int]:
+    """(here, in the paper, pairs): over the (setting, non-oracle method) pairs in both, how many
+    methods have a lower MAE than no adaptation. Where τ is low, it says whether adaptation
+    helping (or not) is what the rankings disagree on."""
+    here = there = pairs = 0
+    for key, rows in maes.items():
+        theirs = paper.get(key) or {}
+        if "no_adaptation" not in rows or "no_adaptation" not in theirs:
+            continue
+        for m in rows:
+            if m == "no_adaptation" or m not in theirs or (m in METHODS and METHODS[m].oracle):
+                continue
+            pairs += 1
+            here += rows[m] < rows["no_adaptation"]
+            there += theirs[m]["MAE"] < theirs["no_adaptation"]["MAE"]
+    return int(here), int(there), pairs
 
 
 def resampled_mae(per_room: Mapping[str, float], rooms: Sequence[str], weights: np.ndarray,
@@ -400,6 +419,10 @@ def _verdict(records: Sequence[Mapping], dataset: str) -> str:
         text += (f"; in brackets, 95 % intervals over {spread['resamples']} resamples of the rooms "
                  f"({'image-weighted' if spread['weighted_by'] == 'images' else 'rooms weighted equally'}; "
                  f"`report.agreement_intervals`)." if spread is not None else ".")
+        here, there, pairs = agreement["beats_none"]
+        if pairs:
+            text += (f" Non-oracle methods better than no adaptation: {here}/{pairs} (setting, method) pairs here, "
+                     f"{there}/{pairs} in the paper.")
     return text
 
 

@@ -132,3 +132,15 @@ def test_older_records_without_rooms_or_images():
     records = _records({"a": AGREES, "b": REVERSED})
     assert room_weights(records) == {}
     assert report.agreement_intervals([{k: v for k, v in r.items() if k != "scene_mae"} for r in records]) is None
+
+
+def test_methods_better_than_no_adaptation_are_counted_here_and_in_the_paper():
+    # Room values 2 - MAE reverse every ranking: a method better than no adaptation in the paper is
+    # worse here, and the reverse; the oracle (gt_training) is not counted.
+    records = _records({"a": REVERSED})
+    paper = report.load_paper_rows("aggregated")
+    there = sum(paper[k][m]["MAE"] < paper[k]["no_adaptation"]["MAE"] for k in SETTINGS for m in paper[k]
+                if m not in ("no_adaptation", "gt_training"))
+    pairs = sum(len(paper[k]) - 2 for k in SETTINGS)
+    assert report.paper_agreement(records)["beats_none"] == (pairs - there, there, pairs)
+    assert report.paper_agreement(_records({"a": AGREES}))["beats_none"] == (there, there, pairs)
