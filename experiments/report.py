@@ -291,8 +291,11 @@ def resampled_mae(per_room: Mapping[str, float], rooms: Sequence[str], weights: 
 
 def agreement_intervals(records: Sequence[Mapping], dataset: str = "aggregated", *, level: float = 0.95,
                         num_resamples: int = 1000, seed: int = 0) -> dict | None:
-    """Room-bootstrap ``level`` intervals of ``paper_agreement``'s τ and ρ: how much of the bar's
-    figures the rooms drawn decide.
+    """The central ``level`` range of ``paper_agreement``'s τ and ρ over bootstrap resamples of the
+    rooms: what other draws of as many rooms give, so how much of the bar's figures the rooms
+    decide. It is the resamples' percentile range, not a confidence interval: a rank statistic's
+    resamples need not centre on the sample's value (drawing a room twice changes the pooled MAEs'
+    order), so the range can leave the point estimate out.
 
     Rooms are resampled with replacement within each target data set (each keeps its number of
     rooms, as the benchmark's design fixes it), the same draw for every method and for every
@@ -416,7 +419,7 @@ def _verdict(records: Sequence[Mapping], dataset: str) -> str:
                  f"setting, mean Kendall τ = {agreement['kendall_tau']:.2f}{tau_ci} over {agreement['settings']} "
                  f"settings; ours' relative MAE change across settings, Spearman ρ = "
                  f"{agreement['spearman_rho']:.2f}{rho_ci}")
-        text += (f"; in brackets, 95 % intervals over {spread['resamples']} resamples of the rooms "
+        text += (f"; in brackets, the central 95 % over {spread['resamples']} resamples of the rooms "
                  f"({'image-weighted' if spread['weighted_by'] == 'images' else 'rooms weighted equally'}; "
                  f"`report.agreement_intervals`)." if spread is not None else ".")
         here, there, pairs = agreement["beats_none"]

@@ -72,7 +72,7 @@ def test_smoke_preset_end_to_end(smoke_run):
     for name in ("stanford", "omniscenes"):
         assert f"## {name} · online · dataset_shift" in tables
     assert tables.count("mean Kendall τ") == 3  # aggregated, then each target
-    assert tables.count("95 % intervals over 1000 resamples of the rooms (image-weighted") == 3
+    assert tables.count("the central 95 % over 1000 resamples of the rooms (image-weighted") == 3
     for png in [out / "mae_per_shift.png", out / "qualitative_online_gamma.png"]:
         assert png.read_bytes()[:8] == PNG, png
 
