@@ -196,7 +196,8 @@ def _paper_adapt() -> AdaptConfig:
 
 def _report() -> SweepConfig:
     # The default preset on 3 sets of target rooms × 2 adaptation seeds: the tables' intervals
-    # then resample 18 rooms per setting instead of 6 (seven default sweeps of work; --dry-run).
+    # then resample 21 target rooms instead of 7 (the large / small splits 15 / 12 instead of 5 / 4;
+    # benchmark v3), seven default sweeps of work (--dry-run).
     # It carries the official-recipe column too (``ours_paper``): 5 min more per default sweep, so
     # the default preset leaves it to ``--methods`` (its 20-minute budget, issue 17).
     return _default().replace(preset="report", data_seeds=(0, 1, 2), seeds=(0, 1), methods=COLUMNS)
