@@ -21,8 +21,8 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from experiments.configs import COLUMNS, ONLINE_SHIFTS, VARIANTS
-from experiments.stats import (Interval, paired_bootstrap, percentile_interval, resample_counts, room_means,
-                               room_weights)
+from experiments.stats import (Interval, paired_bootstrap, percentile_interval, resample_counts, resampled_means,
+                               room_means, room_weights)
 from pcal_jax import io
 from pcal_jax.methods import METHODS
 from pcal_jax.shifts import SHIFTS
@@ -276,19 +276,6 @@ def _beats_none(maes: Mapping[tuple, Mapping[str, float]], paper: Mapping) -> Tu
     return int(here), int(there), pairs
 
 
-def resampled_mae(per_room: Mapping[str, float], rooms: Sequence[str], weights: np.ndarray,
-                  counts: np.ndarray) -> np.ndarray:
-    """(R,) a method's MAE in each bootstrap resample: the mean of ``per_room[room]`` over ``rooms``
-    (n,) weighted by each room's draws ``counts`` (R, n) times its ``weights`` (n,) (its images).
-    A room absent from ``per_room`` weighs nothing; NaN where nothing drawn is present."""
-    present = np.asarray([room in per_room for room in rooms], np.float64)
-    mae = np.asarray([per_room.get(room, 0.0) for room in rooms], np.float64)
-    drawn = np.asarray(counts, np.float64) * (np.asarray(weights, np.float64) * present)
-    total = drawn.sum(axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(total > 0, drawn @ mae / np.where(total > 0, total, 1.0), np.nan)
-
-
 def agreement_intervals(records: Sequence[Mapping], dataset: str = "aggregated", *, level: float = 0.95,
                         num_resamples: int = 1000, seed: int = 0) -> dict | None:
     """The central ``level`` range of ``paper_agreement``'s τ and ρ over bootstrap resamples of the
@@ -340,7 +327,7 @@ def agreement_intervals(records: Sequence[Mapping], dataset: str = "aggregated",
         for key in keys:
             w = np.asarray([weights[key].get(room, 0) if weighted else 1 for room in rooms], np.float64)
             for method, per_room in values[key].items():
-                resampled = resampled_mae(per_room, rooms, w, counts)
+                resampled = resampled_means(per_room, rooms, w, counts)
                 for r in range(num_resamples):
                     maes[r].setdefault(key, {})[method] = float(resampled[r])
     taus, rhos = [], []

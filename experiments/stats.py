@@ -12,7 +12,8 @@ from typing import Mapping, NamedTuple, Sequence
 
 import numpy as np
 
-__all__ = ["Interval", "paired_bootstrap", "percentile_interval", "resample_counts", "room_means", "room_weights"]
+__all__ = ["Interval", "paired_bootstrap", "percentile_interval", "resample_counts", "resampled_means", "room_means",
+           "room_weights"]
 
 
 class Interval(NamedTuple):
@@ -86,3 +87,16 @@ def percentile_interval(values: Sequence[float], level: float = 0.95) -> tuple:
     tail = 100 * (1 - level) / 2
     low, high = np.percentile(values, [tail, 100 - tail])
     return float(low), float(high)
+
+
+def resampled_means(per_room: Mapping[str, float], rooms: Sequence[str], weights: np.ndarray,
+                    counts: np.ndarray) -> np.ndarray:
+    """(R,) a method's pooled MAE in each bootstrap resample: the mean of ``per_room[room]`` over
+    ``rooms`` (n,), weighted by each room's draws ``counts`` (R, n) times its ``weights`` (n,),
+    its images. A room absent from ``per_room`` weighs nothing; NaN where nothing drawn is present."""
+    present = np.asarray([room in per_room for room in rooms], np.float64)
+    mae = np.asarray([per_room.get(room, 0.0) for room in rooms], np.float64)
+    drawn = np.asarray(counts, np.float64) * (np.asarray(weights, np.float64) * present)
+    total = drawn.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, drawn @ mae / np.where(total > 0, total, 1.0), np.nan)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from experiments import report
-from experiments.stats import paired_bootstrap, resample_counts, room_means, room_weights
+from experiments.stats import paired_bootstrap, resample_counts, resampled_means, room_means, room_weights
 from pcal_jax.metrics import METRIC_NAMES
 
 
@@ -117,7 +117,7 @@ def test_a_resample_weighs_each_room_by_its_draws_and_images():
     per_room = {"a": 1.0, "b": 2.0}
     rooms, images = ["a", "b", "c"], np.asarray([1.0, 3.0, 5.0])  # "c": not evaluated for this method
     counts = np.asarray([[1, 1, 1], [2, 0, 0], [0, 2, 1], [0, 0, 3]])
-    got = report.resampled_mae(per_room, rooms, images, counts)
+    got = resampled_means(per_room, rooms, images, counts)
     np.testing.assert_allclose(got[:3], [(1 + 3 * 2) / 4, 1.0, 2.0])
     assert np.isnan(got[3])
 
