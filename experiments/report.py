@@ -47,12 +47,17 @@ def load_paper_rows(dataset: str = "aggregated") -> Dict[tuple, Dict[str, dict]]
     return table
 
 
-def _mean_over_seeds(records: Iterable[Mapping]) -> Dict[tuple, Dict[str, dict]]:
+def _by_setting(records: Iterable[Mapping]) -> Dict[tuple, Dict[str, List[Mapping]]]:
+    """The records grouped ``{(protocol, shift): {method: [record per seed, ...]}}``."""
     groups: Dict[tuple, Dict[str, List[Mapping]]] = defaultdict(lambda: defaultdict(list))
     for r in records:
         groups[(r["protocol"], r["shift"])][r["method"]].append(r)
+    return groups
+
+
+def _mean_over_seeds(records: Iterable[Mapping]) -> Dict[tuple, Dict[str, dict]]:
     out: Dict[tuple, Dict[str, dict]] = {}
-    for key, methods in groups.items():
+    for key, methods in _by_setting(records).items():
         out[key] = {
             m: {**{n: float(np.mean([r[n] for r in rs])) for n in METRIC_NAMES},
                 "seeds": len(rs), "num_images": rs[0]["num_images"]}
@@ -107,9 +112,7 @@ def comparisons(records: Sequence[Mapping]) -> Dict[tuple, dict]:
     Returns ``{key: {"vs_none": {method: Interval}, "ours_vs_best": (method, Interval) | None}}``;
     settings whose records carry no per-room values get empty entries.
     """
-    groups: Dict[tuple, Dict[str, List[Mapping]]] = defaultdict(lambda: defaultdict(list))
-    for r in records:
-        groups[(r["protocol"], r["shift"])][r["method"]].append(r)
+    groups = _by_setting(records)
     means = _mean_over_seeds(records)
     out: Dict[tuple, dict] = {}
     for key, by_method in groups.items():
@@ -240,6 +243,12 @@ def _agreement(maes: Mapping[tuple, Mapping[str, float]], paper: Mapping) -> Tup
     return taus, (_spearman_rho(here, there) if len(here) >= 3 else float("nan"))
 
 
+def _mean_tau(taus: Mapping[tuple, float]) -> float:
+    """Mean of the settings' τ where defined (τ is undefined in a setting whose methods all tie); NaN if none."""
+    defined = [v for v in taus.values() if np.isfinite(v)]
+    return float(np.mean(defined)) if defined else float("nan")
+
+
 def paper_agreement(records: Sequence[Mapping], dataset: str = "aggregated") -> dict | None:
     """How far our results follow the paper's on ``dataset``'s tables (issue 17's bar).
 
@@ -254,7 +263,7 @@ def paper_agreement(records: Sequence[Mapping], dataset: str = "aggregated") -> 
     taus, rho = _agreement(maes, paper)
     if not taus:
         return None
-    return {"kendall_tau": float(np.nanmean(list(taus.values()))), "settings": len(taus), "per_setting": taus,
+    return {"kendall_tau": _mean_tau(taus), "settings": len(taus), "per_setting": taus,
             "spearman_rho": rho, "beats_none": _beats_none(maes, paper)}
 
 
@@ -296,10 +305,7 @@ def agreement_intervals(records: Sequence[Mapping], dataset: str = "aggregated",
     "weighted_by": "images" | "rooms"}``, or None without per-room values or paper settings.
     """
     paper = load_paper_rows(PAPER_DATASETS.get(dataset, dataset))
-    groups: Dict[tuple, Dict[str, List[Mapping]]] = defaultdict(lambda: defaultdict(list))
-    for r in records:
-        if (r["protocol"], r["shift"]) in paper:
-            groups[(r["protocol"], r["shift"])][r["method"]].append(r)
+    groups = {key: by_method for key, by_method in _by_setting(records).items() if key in paper}
     values: Dict[tuple, Dict[str, dict]] = {}  # key -> method -> {room: MAE}
     weights: Dict[tuple, dict] = {}  # key -> {room: images}
     for key, by_method in groups.items():
@@ -334,8 +340,7 @@ def agreement_intervals(records: Sequence[Mapping], dataset: str = "aggregated",
     for per_setting in maes:
         per_setting = {k: {m: v for m, v in rows.items() if np.isfinite(v)} for k, rows in per_setting.items()}
         tau, rho = _agreement(per_setting, paper)
-        defined = [v for v in tau.values() if np.isfinite(v)]  # τ is undefined where a resample ties every method
-        taus.append(float(np.mean(defined)) if defined else float("nan"))
+        taus.append(_mean_tau(tau))
         rhos.append(rho)
     return {"kendall_tau": percentile_interval(taus, level), "spearman_rho": percentile_interval(rhos, level),
             "resamples": num_resamples, "weighted_by": "images" if weighted else "rooms"}

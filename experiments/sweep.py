@@ -262,9 +262,12 @@ class Runner:
         datasets = split.dataset_ids[result.eval_indices][has_gt]
         # Rooms of another data seed are other rooms: their keys say which.
         prefix = f"data{cell.data_seed}:" if cell.data_seed else ""
-        scene_mae = {f"{prefix}{room}": float(image_mae[rooms == room].mean()) for room in np.unique(rooms)}
-        # Its images: the weights that make the rooms' MAEs the cell's pooled one (report.agreement_intervals).
-        scene_images = {f"{prefix}{room}": int(np.sum(rooms == room)) for room in np.unique(rooms)}
+        # Each room's images are the weights that make the rooms' MAEs the cell's pooled one
+        # (report.agreement_intervals).
+        scene_mae, scene_images = {}, {}
+        for room in np.unique(rooms):
+            here = rooms == room
+            scene_mae[f"{prefix}{room}"], scene_images[f"{prefix}{room}"] = float(image_mae[here].mean()), int(here.sum())
         # Each target data set on its own (the paper's per-data-set tables); the cell's own
         # metrics pool every image, as the paper's aggregated tables do.
         per_dataset = {}
