@@ -107,10 +107,15 @@ def _torch_unet(preset: BenchPreset):
     return torch, torch_unet.randomize_batch_norm(torch_unet.torch_unet(cfg)).eval()
 
 
+def _memory_format(torch, layout: str):
+    return torch.channels_last if layout == "channels_last" else torch.contiguous_format
+
+
 def _torch_calls(torch, net, x, layout: str):
     """(fwd, fwdbwd) closures of ``net`` on ``x`` in ``layout`` (nchw | channels_last); the
-    gradient is of the summed output, as the Flax network-alone programs take it."""
-    fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
+    gradient is of the summed output, as the Flax network-alone programs take it. ``net`` is
+    converted in place: a caller switching layouts converts it back (``_memory_format``)."""
+    fmt = _memory_format(torch, layout)
     m, xin = net.to(memory_format=fmt), x.to(memory_format=fmt)
 
     def fwd():
@@ -186,7 +191,7 @@ def worker_torch(task: Mapping[str, Any]) -> Worker:
         fwdbwd()  # warm-up (oneDNN primitive creation)
 
         def timer(fn=fwdbwd, layout=layout):
-            net.to(memory_format=torch.channels_last if layout == "channels_last" else torch.contiguous_format)
+            net.to(memory_format=_memory_format(torch, layout))  # untimed: the other layout's timer converted it
             start = time.perf_counter()
             fn()
             return time.perf_counter() - start

@@ -75,8 +75,8 @@ def child_main(spec: str, tasks: Mapping[str, Callable[[Mapping[str, Any]], Dict
     start = time.perf_counter()
     result = tasks[task["kind"]](task)
     result.update({"wall_s": time.perf_counter() - start, "load_before": load_before,
-                   "load_after": os.getloadavg()[0], "peak_rss_mb": peak_rss_mb()})
-    print(RESULT_TAG + json.dumps(result, default=_json_default), flush=True)
+                   "load_after": os.getloadavg()[0]})
+    _print_result(result)
     return 0
 
 
@@ -90,9 +90,14 @@ def worker_main(spec: str, workers: Mapping[str, Callable[[Mapping[str, Any]], W
         if name == "end":
             break
         print(TIME_TAG + json.dumps(float(worker.timers[name]())), flush=True)
-    result = {**worker.info, "peak_rss_mb": peak_rss_mb()}
-    print(RESULT_TAG + json.dumps(result, default=_json_default), flush=True)
+    _print_result(dict(worker.info))
     return 0
+
+
+def _print_result(result: Dict[str, Any]) -> None:
+    """The child's last line: ``BENCH_RESULT`` and its result, with the process's peak RSS added."""
+    result["peak_rss_mb"] = peak_rss_mb()
+    print(RESULT_TAG + json.dumps(result, default=_json_default), flush=True)
 
 
 def _json_default(obj):

@@ -55,6 +55,17 @@ class StepProgram(NamedTuple):
     rss_setup_mb: float  # peak RSS after the first state was made
     branch_state: Callable[[str], Any]  # makes (and records) a later branch's state
 
+    @property
+    def views_made(self) -> int:
+        """Views the step makes per image: 2·N_aug when ours/tent give each loss its own (views.per_loss)."""
+        return self.config.views.views_per_image if self.method.name in ("ours", "tent") else self.knobs.num_views
+
+    def required_work(self, step_logs: Mapping[str, float]) -> List[Tuple[str, int]]:
+        """The network work a call with these logs could not avoid (``presets.required_work``)."""
+        return required_work(self.method.name, self.knobs.batch_size, self.views_made,
+                             pseudo_label_rotations=self.knobs.pseudo_label_rotations,
+                             stretch_taken=step_logs.get("stretch_views", 0.0) > 0)
+
 
 def step_program(task: Mapping[str, Any]) -> StepProgram:
     """Compile ``task["method"]``'s step at the task's preset (one state per ``task["branches"]``
@@ -91,8 +102,6 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     compiled, batch, key, branches, states = prog.compiled, prog.batch, prog.key, prog.branches, prog.states
     height, width = model.config.resolution
     b, n = knobs.batch_size, knobs.num_views
-    # Views the step makes per image: 2·N_aug when ours/tent give each loss its own (views.per_loss).
-    n_made = config.views.views_per_image if method.name in ("ours", "tent") else n
     repeats = task_repeats(task, task_preset(task))
     options = prog.options
     out: Dict[str, Any] = {"method": method.name, "B": b, "N": n, "views_per_loss": knobs.views_per_loss,
@@ -122,11 +131,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     if running_peaks:
         out["step_running_peak_rss_mb"] = running_peaks
 
-    work_by_branch = {
-        br: required_work(method.name, b, n_made, pseudo_label_rotations=knobs.pseudo_label_rotations,
-                          stretch_taken=logs[br].get("stretch_views", 0.0) > 0) if task.get("network", True) else []
-        for br in branches
-    }
+    work_by_branch = {br: prog.required_work(logs[br]) if task.get("network", True) else [] for br in branches}
     unique = sorted({item for work in work_by_branch.values() for item in work})
     # The initial state's parameters, and its frozen reference's, are the first branch's variables.
     params = prog.variables[branches[0]]["params"]
@@ -154,7 +159,7 @@ def task_step(task: Mapping[str, Any]) -> Dict[str, Any]:
     out["required_work"] = {br: [f"{kind}@{nb}" for kind, nb in work] for br, work in work_by_branch.items()}
     out["required_s"] = {br: float(sum(median(net_times[k]) for k in work)) if work else 0.0
                          for br, work in work_by_branch.items()}
-    out["samples"] = augmented_samples(method.name, b, n_made)
+    out["samples"] = augmented_samples(method.name, b, prog.views_made)
     if task.get("profile"):
         br = branches[0]
         out["profile_ms"] = profile_breakdown(compiled, (states[br], batch, key), reps=1 if repeats <= 2 else 2)
@@ -183,10 +188,7 @@ def worker_step(task: Mapping[str, Any]) -> Worker:
     net_compiled, _ = compile_jitted(net, variables["params"], images, options=prog.options)
     block(net_compiled(variables["params"], images))
     timers["xla:fwdbwd"] = functools.partial(timed, net_compiled, variables["params"], images)
-    n_made = prog.config.views.views_per_image if prog.method.name in ("ours", "tent") else prog.knobs.num_views
-    work = {br: [f"{kind}@{nb}" for kind, nb in required_work(
-                prog.method.name, b, n_made, pseudo_label_rotations=prog.knobs.pseudo_label_rotations,
-                stretch_taken=logs[br].get("stretch_views", 0.0) > 0)] for br in prog.branches}
+    work = {br: [f"{kind}@{nb}" for kind, nb in prog.required_work(logs[br])] for br in prog.branches}
     return Worker(timers, {"method": prog.method.name, "B": b, "N": prog.knobs.num_views,
                            "resolution": [height, width], "compile_s": prog.compile_s,
                            "compiler_options": prog.options, "logs": logs, "networks": prog.networks,
@@ -495,7 +497,7 @@ def render_vs_torch(results, preset) -> str:
             f"round{'s' if rounds != 1 else ''} of one call each (`bench.runner.run_interleaved`). Ratios are "
             f"taken within a round; median (range) over rounds. Reference: oneDNN's faster layout, "
             f"{layout.split(':')[1]}. GFLOP/s: XLA's count of the fwd+bwd"
-            + (f" ({step['fwdbwd_flops'] / 1e9:.0f} GFLOP)" if flops else "") + " over its median time.\n\n"
+            + (f" ({flops / 1e9:.0f} GFLOP)" if flops else "") + " over its median time.\n\n"
             + table(["measured", "required network work", "time (median)", "GFLOP/s", "/ (2 × oneDNN fwd+bwd)",
                      "/ (2 × XLA fwd+bwd)"], rows)
             + errors(results))
