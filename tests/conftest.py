@@ -22,6 +22,18 @@ and no slower that matters at these shapes; the convolutions are library calls e
 Values agree with the AVX2 code to float rounding (ours' smoke loss 0.191306308 → 0.191306323).
 Both flags together: the cold suite 813 → 682 worker-seconds (``BENCHMARKS.md``, "Test suite").
 
+``--xla_cpu_parallel_codegen_split_count=1``: LLVM compiles each program as one module, not
+split across threads. Two workers already keep both cores busy, so the split's threads only
+competed and each part repeated LLVM's set-up: the cold suite 801 → 686 s of CPU, 7.2 → 6.2 min
+(the same hour; a step compiles slower alone, 7.4 → 11.5 s, which is why the experiments keep
+XLA's default).
+
+``--xla_force_host_platform_device_count=2``: two CPU devices in every test process, so the
+data-parallel step is tested in-process (``test_bench``) and its single-device program is the one
+the other tests compile. A persistent-cache key includes the visible devices: with one device in
+the suite and two in a child, the same step was compiled twice, and the child paid a JAX start-up
+of its own. Everything else runs on the first device, as it would with one.
+
 ``PCAL_JAX_CACHE``: the experiments' own compilation cache (``experiments.enable_compilation_cache``,
 called by every ``main`` and inherited by the sweeps the tests start as subprocesses) is the
 tests' cache too, so a step compiled by one test is not compiled again by an experiment.
@@ -32,7 +44,10 @@ from pathlib import Path
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("XLA_FLAGS", "--xla_llvm_disable_expensive_passes=true --xla_cpu_use_fusion_emitters=false "
-                                   "--xla_backend_optimization_level=1 --xla_cpu_max_isa=SSE4_2")
+                                   "--xla_backend_optimization_level=1 --xla_cpu_max_isa=SSE4_2 "
+                                   "--xla_cpu_parallel_codegen_split_count=1")
+if "xla_force_host_platform_device_count" not in os.environ["XLA_FLAGS"]:
+    os.environ["XLA_FLAGS"] += " --xla_force_host_platform_device_count=2"
 # The native kernels (pcal_jax.native) build into the repo's cache, not ~/.cache.
 os.environ.setdefault("PCAL_NATIVE_CACHE", str(Path(__file__).resolve().parents[1] / ".cache" / "native"))
 

@@ -22,7 +22,6 @@ import contextlib
 import functools
 import gzip
 import json
-import os
 from collections import Counter
 
 import chex
@@ -36,6 +35,7 @@ from experiments.configs import ALL_METHODS
 from pcal_jax import model as model_lib
 from pcal_jax import knn as knn_lib
 from pcal_jax import native, pointcloud, sphere, warp
+from pcal_jax.data import DATA_PRESETS
 from pcal_jax.model import init_variables, make_model, max_pool_3x3
 
 # ------------------------------------------------------------------- BENCHMARKS.md blocks
@@ -205,30 +205,6 @@ def test_vs_torch_ratios_are_taken_within_each_round():
     # 200 GFLOP over the medians: XLA 5 s -> 40 GFLOP/s; oneDNN nchw 5.5 s -> 36.
     assert "| XLA fwd+bwd(4), the step's options | — | 5.00 s | 40 | 0.45 (0.40–0.50) | 0.50 |" in text
     assert "| oneDNN fwd+bwd(4), nchw | — | 5.50 s | 36 | 0.50 (0.50–0.50) |" in text
-
-
-# ------------------------------------------------------------------- data parallel
-
-
-def test_sharded_step_equals_single_device_step():
-    # Exactly the devices section's child: ours' smoke step, batch axis over 2 virtual devices.
-    flags = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip()
-    # The tests' persistent compilation cache (conftest) also serves the child on reruns.
-    cache = ({"JAX_COMPILATION_CACHE_DIR": str(jax.config.jax_compilation_cache_dir),
-              "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": str(jax.config.jax_persistent_cache_min_compile_time_secs)}
-             if jax.config.jax_compilation_cache_dir else {})
-    result = runner.run_child({"preset": "smoke", "kind": "devices", "devices": 2, "repeats": 1},
-                             env={"XLA_FLAGS": flags, **cache}, timeout=300, echo=False)
-    assert "error" not in result, result.get("error")
-    assert result["devices"] == 2 and result["platform"] == "cpu"
-    # Same loss, gradient and update up to float reassociation of the all-reduce.
-    assert result["loss_rel_diff"] < 1e-5, result
-    # Gradient and update: ours' discrete choices (kNN, splat) amplify last-bit differences
-    # of the per-device convolutions, so allow 0.1 % of the largest gradient entry; a wrong
-    # reduction across devices (a sum instead of a mean, a missing all-reduce) is off by ~100 %.
-    # (No bound on the parameters themselves: Adam's first step moves each by at most ≈ lr,
-    # so any bound below 2 lr would be a matter of luck on noise-level gradient entries.)
-    assert result["grad_rel_diff"] < 1e-3, result
 
 
 # ------------------------------------------------------------------- required network work
@@ -593,6 +569,26 @@ def test_adapt_study_runs_the_online_protocol():
     batch = lib.knobs(presets.bench_presets()["smoke"].adapt).batch_size
     assert row["steps"] == -(-row["images"] // batch) and row["skipped"] == 0
     assert np.isfinite(row["mae"]) and np.isfinite(row["mae_before"]) and row["mae"] != row["mae_before"]
+
+
+def test_sharded_step_equals_single_device_step():
+    # The devices section's task in this process (conftest gives every test process two CPU
+    # devices): ours' smoke step, batch axis over 2 devices. At the smoke data's image size, its
+    # single-device program is the one the adapt study above (and test_adapt, the smoke sweep)
+    # compile: found in the persistent cache, not compiled again.
+    assert len(jax.devices()) >= 2, "conftest sets --xla_force_host_platform_device_count=2"
+    data = DATA_PRESETS["smoke"]
+    result = step.task_devices({"preset": "smoke", "kind": "devices", "devices": 2, "repeats": 1,
+                                "size": (data.height, data.width)})
+    assert result["devices"] == 2 and result["platform"] == "cpu"
+    # Same loss, gradient and update up to float reassociation of the all-reduce.
+    assert result["loss_rel_diff"] < 1e-5, result
+    # Gradient and update: ours' discrete choices (kNN, splat) amplify last-bit differences
+    # of the per-device convolutions, so allow 0.1 % of the largest gradient entry; a wrong
+    # reduction across devices (a sum instead of a mean, a missing all-reduce) is off by ~100 %.
+    # (No bound on the parameters themselves: Adam's first step moves each by at most ≈ lr,
+    # so any bound below 2 lr would be a matter of luck on noise-level gradient entries.)
+    assert result["grad_rel_diff"] < 1e-3, result
 
 
 def test_compile_section_compiles_one_lowering_under_each_variant():

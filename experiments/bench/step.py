@@ -196,12 +196,14 @@ def worker_step(task: Mapping[str, Any]) -> Worker:
                            "fwdbwd_flops": xla_flops(net_compiled)})
 
 
-def _plain_step(method, preset, config, *, compiler_options=None):
+def _plain_step(method, preset, config, *, compiler_options=None, size=None):
     """(adapter, state, batch, key) of ``method``'s step at the preset's network and size: random
     weights biased so ours' stretch branch is not taken (``BRANCH_BIAS["none"]``), a rendered
-    target batch, key 0. ``compiler_options``: ``make_adapter``'s (None: the project's)."""
+    target batch, key 0. ``compiler_options``: ``make_adapter``'s (None: the project's).
+    ``size``: ``(H, W)`` of the images instead of the network's resolution (it is fully
+    convolutional)."""
     model = make_model(preset.model)
-    height, width = model.config.resolution
+    height, width = model.config.resolution if size is None else size
     batch = step_batch(method, lib.knobs(config).batch_size, height, width)
     adapter = lib.make_adapter(method, model, config, compiler_options=compiler_options)
     state = adapter.init(network_variables(model, depth_bias=BRANCH_BIAS["none"]))
@@ -209,7 +211,8 @@ def _plain_step(method, preset, config, *, compiler_options=None):
 
 
 def task_devices(task: Mapping[str, Any]) -> Dict[str, Any]:
-    """A method's step on one device vs data-parallel over D devices (batch axis sharded)."""
+    """A method's step on one device vs data-parallel over D devices (batch axis sharded);
+    ``task["size"]``: ``(H, W)`` images instead of the network's resolution."""
     preset = task_preset(task)
     config = task_config(preset, task)
     knobs = lib.knobs(config)
@@ -220,10 +223,13 @@ def task_devices(task: Mapping[str, Any]) -> Dict[str, Any]:
     if knobs.batch_size % d:
         raise ValueError(f"batch {knobs.batch_size} is not divisible by {d} devices")
     method = lib.get_method(task.get("method", "ours"))
-    adapter, state, batch, key = _plain_step(method, preset, config)
+    size = tuple(task["size"]) if task.get("size") else None
+    adapter, state, batch, key = _plain_step(method, preset, config, size=size)
     repeats = task_repeats(task, preset)
 
-    single = jax.device_put((state, batch, key), devices[0])
+    # Uncommitted, so on the default device (devices[0]) and the very program every other
+    # caller compiles: committing them changes the lowered module and its cache key.
+    single = (state, batch, key)
     c_single, compile_single = compile_jitted(adapter.step, *single)
     out_single = block(c_single(*single))
     mesh = Mesh(np.asarray(devices[:d]), ("data",))
