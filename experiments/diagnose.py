@@ -42,7 +42,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from experiments import sweep
+from experiments import report, sweep
 from experiments.configs import ONLINE_SHIFTS, get_config
 from experiments.report import read_results
 from pcal_jax import adapt, metrics, views
@@ -128,13 +128,16 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
     ``records``: a sweep's cells (``experiments.report.read_results``); the online
     ``no_adaptation`` and ``bn_stats`` cells of adaptation seed ``seed`` are used. Returns rows
     ``{"shift", "dataset", "MAE_source", "MAE", "gap", "appearance_closed", "scale_closed",
-    "appearance", "scale", "shape", "median_ratio"}``: gap = MAE − MAE_source (in domain);
+    "appearance", "scale", "shape", "median_ratio", "paper_MAE"}``: gap = MAE − MAE_source (in domain);
     appearance_closed = MAE − MAE of bn_stats and scale_closed = MAE − MAE with a per-image
     scale oracle (metres); appearance and scale are those over the gap, shape = 1 − appearance −
     scale (the two closed shares can overlap, so shape is a remainder, not a measurement). Where
     the target is no harder than the source (gap ≤ 0) there is no gap to share out: the three
-    shares are NaN, the closed metres are still given.
+    shares are NaN, the closed metres are still given. paper_MAE: the paper's no-adaptation MAE
+    for the same shift on the real counterpart (NaN where it has none), so a reader sees how hard
+    each target is beside how hard the real one was.
     """
+    paper = {name: report.load_paper_rows(report.PAPER_DATASETS[name]) for name in report.PAPER_DATASETS}
     in_domain = scale_gap(runner, runner.splits["source_val"])["MAE"]
     cells = {(r["shift"], r["method"]): r for r in records
              if r["protocol"] == "online" and r["seed"] == seed and not r.get("data_seed")}
@@ -157,20 +160,23 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
             rows.append({"shift": shift, "dataset": name, "MAE_source": in_domain, "MAE": oracle["MAE"], "gap": gap,
                          "appearance_closed": appearance_closed, "scale_closed": scale_closed,
                          "appearance": appearance, "scale": scale, "shape": 1.0 - appearance - scale,
-                         "median_ratio": oracle["median_ratio"]})
+                         "median_ratio": oracle["median_ratio"],
+                         "paper_MAE": paper.get(name, {}).get(("online", shift), {}).get("no_adaptation", {}).get(
+                             "MAE", float("nan"))})
     return rows
 
 
 def gap_anatomy_markdown(rows: Sequence[dict]) -> str:
     """``gap_anatomy``'s rows as a markdown table."""
     lines = ["| shift | data set | MAE (no adaptation) | gap over in-domain | appearance (bn_stats) | scale (oracle) "
-             "| shape (rest) | median gt / pred |", "|---|---|---|---|---|---|---|---|"]
+             "| shape (rest) | median gt / pred | paper: MAE (no adaptation) |", "|---|---|---|---|---|---|---|---|---|"]
     def share(x: float) -> str:  # NaN where there is no gap to share out (gap <= 0)
         return "—" if math.isnan(x) else f"{100 * x:+.0f} %"
 
     for r in rows:
         lines.append(f"| {r['shift']} | {r['dataset']} | {r['MAE']:.3f} | {r['gap']:+.3f} | {share(r['appearance'])} "
-                     f"| {share(r['scale'])} | {share(r['shape'])} | {r['median_ratio']:.2f} |")
+                     f"| {share(r['scale'])} | {share(r['shape'])} | {r['median_ratio']:.2f} "
+                     f"| {'—' if math.isnan(r['paper_MAE']) else format(r['paper_MAE'], '.3f')} |")
     return "\n".join(lines)
 
 

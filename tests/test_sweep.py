@@ -132,7 +132,12 @@ def test_gap_anatomy_reads_the_sweeps_cells(smoke_run, capsys):
             np.testing.assert_allclose(row["appearance"] + row["scale"] + row["shape"], 1.0, rtol=1e-6)
         else:  # a target no harder than the source has no gap to share out
             assert np.isnan(row["appearance"]) and np.isnan(row["scale"]) and np.isnan(row["shape"])
-    assert "| shift | data set |" in capsys.readouterr().out
+    # Beside each row, the paper's no-adaptation MAE for that shift on the real counterpart (its CSV).
+    by_key = {(r["shift"], r["dataset"]): r for r in rows}
+    assert by_key[("dataset_shift", "aggregated")]["paper_MAE"] == 0.4412  # Table B.30
+    assert by_key[("dataset_shift", "stanford")]["paper_MAE"] == 0.4538  # Table B.18
+    assert by_key[("dataset_shift", "omniscenes")]["paper_MAE"] == 0.4334  # Table B.6
+    assert "| shift | data set |" in (printed := capsys.readouterr().out) and "| 0.441 |" in printed
 
 
 def test_rerun_skips_finished_cells(smoke_run, capsys):
@@ -347,11 +352,11 @@ def test_gap_anatomy_table_marks_a_target_with_no_gap():
     from experiments.diagnose import gap_anatomy_markdown
 
     row = {"shift": "small_scene", "dataset": "stanford", "MAE": 0.40, "gap": -0.05, "appearance": float("nan"),
-           "scale": float("nan"), "shape": float("nan"), "median_ratio": 0.95}
+           "scale": float("nan"), "shape": float("nan"), "median_ratio": 0.95, "paper_MAE": 0.369}
     line = gap_anatomy_markdown([row, dict(row, dataset="omniscenes", gap=0.4, appearance=0.25, scale=0.5,
-                                                shape=0.25)]).splitlines()
-    assert line[2] == "| small_scene | stanford | 0.400 | -0.050 | — | — | — | 0.95 |"
-    assert line[3] == "| small_scene | omniscenes | 0.400 | +0.400 | +25 % | +50 % | +25 % | 0.95 |"
+                                                shape=0.25, paper_MAE=float("nan"))]).splitlines()
+    assert line[2] == "| small_scene | stanford | 0.400 | -0.050 | — | — | — | 0.95 | 0.369 |"
+    assert line[3] == "| small_scene | omniscenes | 0.400 | +0.400 | +25 % | +50 % | +25 % | 0.95 | — |"
 
 
 def test_the_compilation_cache_threshold_follows_jaxs_variable(monkeypatch):
