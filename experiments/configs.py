@@ -151,7 +151,8 @@ def _default() -> SweepConfig:
         preset="default", data="default", model="default", pretrain_preset="default",
         adapt=AdaptConfig(
             # 1e-4 (official 1e-5): chosen on benchmark v3's validation scenes by entry 29's rule
-            # (decisions 1, 29, 30: 1e-4 won on v1, 1e-5 on v2, 1e-4 on v3 with metric losses).
+            # (decisions 1, 29, 30: 1e-4 won on v1, 1e-5 on v2, 1e-4 on v3 with metric losses);
+            # on v4's the whole recipe beat the official one again (decisions 38).
             learning_rate=1e-4,
             # One image per step (official: 4 samples of the augmented set). A step still holds
             # 1 + N_aug samples; B = 4 images would give N / 4 steps per scene of N images.
@@ -197,7 +198,7 @@ def _paper_adapt() -> AdaptConfig:
 def _report() -> SweepConfig:
     # The default preset on 3 sets of target rooms × 2 adaptation seeds: the tables' intervals
     # then resample 21 target rooms instead of 7 (the large / small splits 15 / 12 instead of 5 / 4;
-    # benchmark v3), seven default sweeps of work (--dry-run).
+    # benchmark v3 and v4), seven default sweeps of work (--dry-run).
     # It carries the official-recipe column too (``ours_paper``): 5 min more per default sweep, so
     # the default preset leaves it to ``--methods`` (its 20-minute budget, issue 17).
     return _default().replace(preset="report", data_seeds=(0, 1, 2), seeds=(0, 1), methods=COLUMNS)

@@ -58,6 +58,60 @@ def test_layout_shapes_match_their_names():
         make_scene(0, layout="castle")
 
 
+def _upward_hits(scene, n_across=20, n_along=60):
+    """Heights (N,) that vertical rays from the floor first hit, over a grid on the plan."""
+    x0, y0, x1, y1 = scene.floor_rects[0]
+    grid = np.stack(np.meshgrid(np.linspace(x0 + 0.05, x1 - 0.05, n_across),
+                                np.linspace(y0 + 0.05, y1 - 0.05, n_along)), -1).reshape(-1, 2)
+    origins = np.c_[grid, np.full(len(grid), 0.005)]
+    _, t = cast_rays(scene.mesh, origins, np.tile([0.0, 0.0, 1.0], (len(grid), 1)))
+    return t + 0.005
+
+
+def test_office_buildings_hold_what_s3dis_labels():
+    # S3DIS' classes: offices with chairs, tables (desks), bookcases, boards; columns and beams.
+    beamed = pilastered = 0
+    for seed in range(6):
+        office = make_scene(seed, size="medium", style="target", layout="office")
+        sides = office.floor_rects[0, 2:] - office.floor_rects[0, :2]
+        assert len(office.floor_rects) == 1 and 3.0 <= sides.min() and sides.max() <= 8.0 + 1e-9
+        chairs = np.isclose(office.obstacles[:, 2] - office.obstacles[:, 0], 0.56) & np.isclose(
+            office.obstacles[:, 3] - office.obstacles[:, 1], 0.56)
+        assert chairs.sum() >= 1, f"office {seed} has no chair"
+        heights = _upward_hits(office)
+        # Desks, chairs and bookcases cover a good part of the floor, yet the middle stays free
+        # for the scanner.
+        assert np.mean(heights < 2.0) >= 0.1
+        assert free_space_mask(office.floor_rects[0].reshape(2, 2).mean(0, keepdims=True), office.floor_rects,
+                               office.obstacles)[0]
+        hallway = make_scene(seed, size="large", style="target", layout="office_hallway")
+        sides = hallway.floor_rects[0, 2:] - hallway.floor_rects[0, :2]
+        assert 1.6 <= sides.min() <= 3.0 + 1e-9 and sides.max() >= 12.0  # still a hallway
+        for scene in (office, hallway):
+            # A beam: a band of the ceiling 0.3-0.55 m lower (fixtures hang only 4 cm).
+            heights = _upward_hits(scene)
+            beamed += np.mean((heights > scene.ceiling - 0.6) & (heights < scene.ceiling - 0.25)) >= 0.02
+            # No light hangs inside a beam (it would light nothing): from each light, every ray
+            # meets a surface from its front.
+            rays = camera_rays(8, 16).reshape(-1, 3)
+            for light in scene.light_positions:
+                tri, _ = cast_rays(scene.mesh, np.broadcast_to(light, rays.shape), rays)
+                assert np.all(np.einsum("ij,ij->i", scene.mesh.face_normals[tri], rays) < 0), "a light inside a solid"
+        # Pilasters: piers of one size standing out of the long walls, 0.3-0.5 m wide, shallow
+        # enough to leave the hallway its width.
+        (x0, y0, x1, y1), long_x = hallway.floor_rects[0], sides[0] >= sides[1]
+        ob = hallway.obstacles
+        on_wall = (np.isclose(ob[:, 1], y0) | np.isclose(ob[:, 3], y1)) if long_x else (
+            np.isclose(ob[:, 0], x0) | np.isclose(ob[:, 2], x1))
+        size = np.round(np.c_[ob[:, 2] - ob[:, 0], ob[:, 3] - ob[:, 1]], 9)[on_wall]
+        if len(size):
+            pair, count = np.unique(size, axis=0, return_counts=True)
+            width, depth = pair[count.argmax()] if long_x else pair[count.argmax()][::-1]
+            pilastered += count.max() >= 2 and 0.3 <= width <= 0.5 and depth <= 0.12 * sides.min() + 1e-9
+    assert pilastered >= 3, f"only {pilastered} of 6 hallways have pilasters"
+    assert beamed >= 2, "no office room or hallway has a beam"
+
+
 def test_a_robot_faces_along_its_path():
     scene = make_scene(5, size="medium", style="hotel")
     xy, headings = sample_trajectory(scene, 12, seed=1, step=(0.3, 0.6))

@@ -161,7 +161,7 @@ def test_a_presets_rooms_follow_the_domains_mix_as_quotas():
     stanford = room_layouts(preset, "stanford")
     assert list(stanford) == list(preset.scene_seeds)
     # 62 % offices, 22 % hallways, ...: of 3 rooms two offices and a hallway, whatever the seeds.
-    assert sorted(stanford.values()) == [("corridor", "large"), ("room", "medium"), ("room", "medium")]
+    assert sorted(stanford.values()) == [("office", "medium"), ("office", "medium"), ("office_hallway", "large")]
     assert room_layouts(preset.replace(scene_seeds=(1000, 1001, 1002)), "stanford") == dict(
         zip((1000, 1001, 1002), stanford.values()))
     assert tuple(room_layouts(preset, "omniscenes").values()) == TARGET_DOMAINS["omniscenes"].allocate_layouts("target", 3)

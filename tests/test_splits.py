@@ -56,9 +56,10 @@ def test_plan_layouts_styles_and_disjoint_seeds():
             assert room.dataset_id == config.dataset_names.index(room.domain)
     assert all(r.size == "large" for r in plans["large"]) and all(r.size != "large" for r in plans["small"])
     # The mixes are quotas: the default's 2-4 rooms a split give each domain its typical rooms.
-    assert {(r.layout, r.size) for r in plans["target"]} == {("room", "medium"), ("corridor", "large"), ("room", "large")}
+    assert {(r.layout, r.size) for r in plans["target"]} == {("office", "medium"), ("office_hallway", "large"),
+                                                             ("room", "medium"), ("room", "large")}
     assert sorted(r.layout for r in plans["large"] if r.domain == "omniscenes") == ["banquet", "room"]
-    assert {r.layout for r in plans["large"] if r.domain == "stanford"} == {"corridor"}
+    assert {r.layout for r in plans["large"] if r.domain == "stanford"} == {"office_hallway"}
     assert {r.layout for r in plans["small"] if r.domain == "stanford"} == {"utility", "room"}
     seeds = [room.seed for plan in plans.values() for room in plan]
     assert len(set(seeds)) == len(seeds), "two splits share a scene"
@@ -315,18 +316,29 @@ def test_progress_bar_is_shown(tmp_path, capsys):
 
 
 def test_source_styles_vary_more_than_a_target_domains():
-    # The source plays Matterport3D (~90 buildings in every taste): its rooms' mean colours
-    # spread wider than the rooms of one target data set, which share a building style.
-    config = DataConfig(height=16, width=32, seed=3, source_train_scenes=1, source_val_scenes=8, views_per_scene=1,
-                        targets=(TargetSpec("stanford", (8, 1, 1), (1, 1)),))
-    source = build_split(config, "source_val", progress=False).images
-    target = build_split(config, "target", progress=False).images
-    rows = slice(3, -3)  # below and above the caps
+    # The source plays Matterport3D (~90 buildings in every taste): its rooms' palettes spread
+    # wider than the rooms of one target data set, which share a building style. Measured on
+    # each room's area-weighted surface colour, not on its images: the light and what a view
+    # happens to face (a desk, a whiteboard) move an image's mean colour as much as the palette
+    # does, and over 8 rooms that made the images' spread a matter of the seed.
+    config = DataConfig(height=16, width=32, seed=3, source_train_scenes=1, source_val_scenes=40, views_per_scene=1,
+                        targets=(TargetSpec("stanford", (40, 1, 1), (1, 1)), TargetSpec("omniscenes", (40, 1, 1), (1, 1))))
 
-    def spread(x):
-        return float(np.linalg.norm(np.std(x[:, rows].mean(axis=(1, 2)), axis=0)))
+    def palette(room):
+        scene = make_scene(room.seed, size=room.size, style=room.style, layout=room.layout)
+        m = scene.materials
+        colour = 0.5 * (m.color_a + m.color_b)[scene.face_material]
+        weight = scene.mesh.area_faces * ~m.emissive[scene.face_material]
+        return (colour * weight[:, None]).sum(0) / weight.sum()
 
-    assert spread(source) > 1.5 * spread(target), (spread(source), spread(target))
+    def spread(rooms):
+        return float(np.linalg.norm(np.std([palette(r) for r in rooms], axis=0)))
+
+    source = spread(split_plan(config, "source_val"))
+    target = split_plan(config, "target")
+    for domain in ("stanford", "omniscenes"):
+        one_style = spread([r for r in target if r.domain == domain])
+        assert source > 1.2 * one_style, (domain, source, one_style)
 
 
 def test_split_validation():

@@ -9,11 +9,18 @@ from the results it gives (issue 17):
 =================  ===========================================  ===========================================
 property           ``stanford`` (Stanford 2D-3D-S)               ``omniscenes`` (OmniScenes, turtlebot split)
 =================  ===========================================  ===========================================
-buildings          offices, conference rooms (fixed "target"     a wedding venue and a hotel: the README of
-                   style: cool greys, tiles, carpets)            the data set's repository (PICCOLO) gives
-                                                                 "7 scenes ranging from wedding halls to
-                                                                 hotel rooms" ("hotel" style: cream walls,
-                                                                 wood, patterned carpets, warm light)
+buildings          three office buildings of Stanford (fixed     a wedding venue and a hotel: the README of
+                   "target" style: cool greys, tiles, carpets),  the data set's repository (PICCOLO) gives
+                   furnished and built as S3DIS labels them:     "7 scenes ranging from wedding halls to
+                   its 13 classes are ceiling, floor, wall,      hotel rooms" ("hotel" style: cream walls,
+                   beam, column, window, door, table, chair,     wood, patterned carpets, warm light)
+                   sofa, bookcase, board, clutter: offices hold
+                   workstations (desk, swivel chair, monitor)
+                   along the walls, bookcases and a whiteboard
+                   (``office`` layout), and rooms and hallways
+                   show the structure: pilasters on the walls,
+                   beams under the ceiling (``office``,
+                   ``office_hallway``)
 room mix           by the room-type counts of S3DIS (the same    one share per room type, as the paper's
 (``target``)       scans; 274 typed rooms): offices, conference  categories (supplementary §B.1.1) name
                    rooms and lounges 170 (62 %), hallways 61     them: a wedding hall 1/7, a lobby and a
@@ -43,7 +50,13 @@ missing pixels     black polar caps in the image: ≈ 11–15° at    the robot'
                    at the top, 3.5–5.4 % at the bottom)
 =================  ===========================================  ===========================================
 
-The room mixes are ``DATA_VERSION`` 3's (issue 17). Version 2 had Stanford's offices at 75 % and
+The room mixes are ``DATA_VERSION`` 3's (issue 17). Version 4 builds the Stanford-like offices
+and hallways as an office building's (``office``, ``office_hallway`` layouts: workstations,
+swivel chairs, monitors, bookcases, whiteboards, pilasters, beams); version 3 used the source's
+own ``room`` and ``corridor`` generators, so the Stanford-like target was the source domain in
+other colours (no-adaptation MAE 0.18 m on validation rooms against 0.15 in domain, where the
+real Stanford 2D-3D-S is as hard for a Matterport3D network as OmniScenes is: paper tables B.6
+and B.18). The S3DIS class list is written from memory, as the room counts below. Version 2 had Stanford's offices at 75 % and
 its large split 60 % hallways / 40 % auditoriums, and OmniScenes' large split wedding halls only,
 its typical rooms 80 % hotel rooms / 20 % wedding halls: the wedding hall, one scene of seven,
 held a third of its images, and the Stanford-like rooms were mostly the source's own medium
@@ -170,9 +183,9 @@ TARGET_DOMAINS: Mapping[str, Domain] = {
         layouts={
             # S3DIS' room-type counts (274 typed rooms): offices / conference rooms / lounges 170,
             # hallways 61, storage / WC / pantry / copy rooms 35, auditoriums / lobbies / open spaces 8.
-            "target": (("room", "medium", 0.62), ("corridor", "large", 0.22), ("utility", "small", 0.09),
+            "target": (("office", "medium", 0.62), ("office_hallway", "large", 0.22), ("utility", "small", 0.09),
                        ("room", "small", 0.04), ("room", "large", 0.02), ("auditorium", "large", 0.01)),
-            "large": (("corridor", "large", 0.95), ("auditorium", "large", 0.05)),
+            "large": (("office_hallway", "large", 0.95), ("auditorium", "large", 0.05)),
             "small": (("utility", "small", 0.69), ("room", "small", 0.31)),  # WC: 11 of the 35
         },
     ),

@@ -460,20 +460,29 @@ def _resolve_style(style, rng: np.random.Generator) -> SceneStyle:
 # hotel rooms); the others are the building types whose geometry differs most from a room:
 # hallways (long and narrow), auditoriums (tiered seating before a stage), banquet / wedding
 # halls (round tables either side of an aisle), utility rooms (storage, pantry, copy room:
-# small, every wall lined with shelves and cabinets).
+# small, every wall lined with shelves and cabinets), and an office building's rooms: offices
+# (workstations along the walls: desks, swivel chairs, monitors, bookcases, a whiteboard; a
+# conference table in some) and its hallways, both with the building's exposed structure
+# (pilasters along the walls, beams under the ceiling).
 LAYOUTS: Mapping[str, Tuple[str, ...]] = {
     "room": SIZES,
     "corridor": ("large",),
     "auditorium": ("large",),
     "banquet": ("large",),
     "utility": ("small",),
+    "office": ("medium",),
+    "office_hallway": ("large",),
 }
+_CORRIDORS = ("corridor", "office_hallway")  # long and narrow plans, doors along the long sides
 
 _LAYOUT_SPECS = {
     "corridor": _SizeSpec((1.6, 3.0), (2.5, 3.2), 0.0, (2, 4), (0.8, 1.1), 4, 0.0, 10, 1.0),
     "auditorium": _SizeSpec((12.0, 22.0), (4.5, 7.0), 0.0, (1, 3), (1.6, 2.4), 0, 0.0, 12, 1.4),
     "banquet": _SizeSpec((14.0, 26.0), (4.5, 7.5), 0.0, (1, 3), (1.8, 3.0), 0, 0.0, 12, 1.4),
     "utility": _SizeSpec((1.6, 3.2), (2.3, 2.8), 0.0, (1, 1), (0.7, 0.9), 7, 0.0, 1, 0.6),
+    # Offices are rectangles (no L): rows of desks along straight walls.
+    "office": _SizeSpec((3.0, 8.0), (2.6, 3.2), 0.0, (1, 2), (0.8, 1.0), 4, 0.0, 4, 1.0),
+    "office_hallway": _SizeSpec((1.6, 3.0), (2.5, 3.2), 0.0, (2, 4), (0.8, 1.1), 4, 0.0, 10, 1.0),
 }
 
 
@@ -489,8 +498,11 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
       layout: ``"room"`` (any size) or one of the building types of ``LAYOUTS``:
         ``"corridor"`` (1.6–3 m × 12–30 m), ``"auditorium"`` (12–22 m, tiered seat rows
         before a stage), ``"banquet"`` (14–26 m, round tables either side of a central aisle,
-        a stage at one end) — all ``size="large"`` — and ``"utility"`` (``size="small"``, shelves
-        and cabinets on the walls).
+        a stage at one end), ``"office_hallway"`` (a corridor with an office building's
+        pilasters and ceiling beams) — all ``size="large"`` —, ``"utility"`` (``size="small"``,
+        shelves and cabinets on the walls) and ``"office"`` (``size="medium"``, 3–8 m, ceiling
+        2.6–3.2 m: workstations along the walls or a conference table, bookcases, a whiteboard,
+        pilasters and beams).
 
     Returns:
       An :class:`IndoorScene`.
@@ -511,7 +523,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
     palette = Palette(style_obj, rng, builder)
 
     # ---- plan: a W × D rectangle centred at the origin, optionally minus its (+x, +y) corner.
-    if layout == "corridor":  # width across, length along y
+    if layout in _CORRIDORS:  # width across, length along y
         width, depth = float(rng.uniform(*spec.side)), float(rng.uniform(12.0, 30.0))
     else:
         width, depth = rng.uniform(*spec.side, size=2)
@@ -537,7 +549,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
         polygon = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
         floor_rects = np.array([[x0, y0, x1, y1]])
         outer_edges = [0, 1, 2, 3]
-        if layout == "corridor":
+        if layout in _CORRIDORS:
             outer_edges = [1, 3, 1, 3, 0, 2]  # doors mostly along the long sides (edges 1, 3)
         elif layout in ("auditorium", "banquet"):
             outer_edges = [0, 1, 3]  # not behind the stage (edge 2, at +y)
@@ -565,7 +577,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
         doors[e] = (start, start + door_w)
 
     door_h = float(min(ceiling - 0.2, rng.uniform(2.0, 2.3) if size != "large" else rng.uniform(2.6, 3.4)))
-    if layout == "corridor":
+    if layout in _CORRIDORS:
         door_h = float(min(ceiling - 0.2, rng.uniform(2.0, 2.3)))
     for e in range(len(polygon)):
         p, q = np.array(polygon[e]), np.array(polygon[(e + 1) % len(polygon)])
@@ -590,8 +602,17 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
                 obstacles.append((cx - half, cy - half, cx + half, cy + half))
 
     # ---- furniture
+    beams: list = []  # ceiling beams' footprints: no light fixture hangs inside one
     furniture_mats = [palette.draw(style_obj.furniture_colors, style_obj.furniture_textures) for _ in range(4)]
-    if layout == "auditorium":
+    if layout in ("office", "office_hallway"):
+        structure_mat = palette.draw(style_obj.wall_colors, style_obj.wall_textures)
+        beams = _office_structure(builder, rng, (x0, y0, x1, y1), ceiling, structure_mat, obstacles, blocked)
+    if layout == "office":
+        board_mat = builder.material(0, (0.93, 0.94, 0.95), (0.93, 0.94, 0.95), 1.0, 0.0, 0)
+        dark_mat = builder.material(0, (0.06, 0.06, 0.07), (0.06, 0.06, 0.07), 1.0, 0.0, 0)
+        _office_interior(builder, rng, size, (x0, y0, x1, y1), ceiling, furniture_mats, board_mat, dark_mat,
+                         obstacles, blocked)
+    elif layout == "auditorium":
         _auditorium_interior(builder, rng, (x0, y0, x1, y1), ceiling, furniture_mats, floor_mat, obstacles)
     elif layout == "banquet":
         _banquet_interior(builder, rng, palette, style_obj, (x0, y0, x1, y1), furniture_mats, obstacles, blocked)
@@ -604,7 +625,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
             if placed >= n_items:
                 break
             if place_furniture(builder, rng, size, floor_rects, obstacles, blocked, furniture_mats, ceiling,
-                                wall_items_only=layout in ("utility", "corridor")):
+                                wall_items_only=layout in ("utility",) + _CORRIDORS):
                 placed += 1
 
     # ---- lights: a grid of ceiling fixtures over the plan, at most ``max_lights``.
@@ -619,8 +640,8 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
     light_z = ceiling - LIGHT_DROP
     light_rgb = np.asarray(style_obj.light_color, dtype=np.float64)
     lights, colors = [], []
-    for lx, ly in chosen:
-        half = 0.15 if size != "large" or layout == "corridor" else 0.3
+    half = 0.15 if size != "large" or layout in _CORRIDORS else 0.3
+    for lx, ly in (_clear_of_beams(c, beams, half + 0.1) for c in chosen):
         builder.box((lx - half, ly - half, ceiling - FIXTURE_DEPTH), (lx + half, ly + half, ceiling), fixture_mat)
         lights.append((lx, ly, light_z))
         colors.append(light_rgb * rng.uniform(*style_obj.light_power) * rng.uniform(0.9, 1.1, 3).clip(0, 1.1))
@@ -673,6 +694,189 @@ def _auditorium_interior(builder: SceneBuilder, rng, plan, ceiling, mats, floor_
         builder.box((sx0, ya + 0.25, z), (sx1, ya + 0.75, z + 0.45), seat_mat)  # seats
         builder.box((sx0, ya + 0.15, z), (sx1, ya + 0.25, z + 0.95), seat_mat)  # backs (face +y)
     obstacles.append((sx0, front - n_rows * row_depth, sx1, front))
+
+
+def _office_structure(builder: SceneBuilder, rng, plan, ceiling, mat, obstacles, blocked) -> list:
+    """An office building's exposed structure in a rectangular room or hallway: pilasters
+    (floor-to-ceiling piers standing out of the two long walls) and, in some rooms, beams
+    under the ceiling spanning the short side between facing pilasters.
+
+    S3DIS labels both as their own classes (*column*, *beam*): they are part of the
+    buildings Stanford 2D-3D-S was scanned in, and rare in Matterport3D's homes. Pilasters
+    are obstacles for the cameras; none stands in a doorway's clearance zone. Returns the
+    beams' footprints ``[(xmin, ymin, xmax, ymax)]`` (the lights keep out of them).
+    """
+    x0, y0, x1, y1 = plan
+    along_x = (x1 - x0) >= (y1 - y0)  # the long axis
+    short = min(x1 - x0, y1 - y0)
+    has_pilasters, has_beams = rng.random() < 0.7, rng.random() < 0.5
+    if not (has_pilasters or has_beams):
+        return []
+    lo, hi = (x0, x1) if along_x else (y0, y1)
+    stations = grid_centres(lo, hi, float(rng.uniform(3.0, 5.0)))[1:] if hi - lo > 6.0 else np.array([0.5 * (lo + hi)])
+    width = float(rng.uniform(0.3, 0.5))
+    depth = float(min(rng.uniform(0.15, 0.35), 0.12 * short))  # hallways keep their width
+    beam_depth = float(rng.uniform(0.3, 0.55))
+    beams = []
+    for t in stations:
+        a, b = t - width / 2, t + width / 2
+        if has_pilasters:
+            for side in (0, 1):  # the two long walls
+                if along_x:
+                    rect = (a, y0, b, y0 + depth) if side == 0 else (a, y1 - depth, b, y1)
+                else:
+                    rect = (x0, a, x0 + depth, b) if side == 0 else (x1 - depth, a, x1, b)
+                if _overlaps(rect, blocked, 0.0):
+                    continue
+                builder.box((rect[0], rect[1], 0.0), (rect[2], rect[3], ceiling), mat)
+                obstacles.append(rect)
+        if has_beams:
+            lo_xy, hi_xy = ((a, y0), (b, y1)) if along_x else ((x0, a), (x1, b))
+            builder.box((*lo_xy, ceiling - beam_depth), (*hi_xy, ceiling), mat)
+            beams.append((*lo_xy, *hi_xy))
+    return beams
+
+
+def _clear_of_beams(point, beams, clearance: float):
+    """``point`` (x, y), moved out of any beam footprint ``(xmin, ymin, xmax, ymax)`` it lies
+    within ``clearance`` of, along the beam's short side to the nearer edge: a light inside a
+    beam would light nothing. Beams stand metres apart, so the moved point clears the others."""
+    x, y = point
+    for bx0, by0, bx1, by1 in beams:
+        if bx0 - clearance < x < bx1 + clearance and by0 - clearance < y < by1 + clearance:
+            if bx1 - bx0 <= by1 - by0:  # a beam across y: move along x
+                x = bx0 - clearance if x - bx0 < bx1 - x else bx1 + clearance
+            else:
+                y = by0 - clearance if y - by0 < by1 - y else by1 + clearance
+    return x, y
+
+
+def _office_chair(builder: SceneBuilder, centre, facing, mat) -> Tuple[float, float, float, float]:
+    """A swivel chair at ``centre`` (x, y) facing ``facing`` (a unit axis vector): a round
+    base, a stem, a seat and a back on the side away from the desk. Returns its footprint."""
+    cx, cy = centre
+    builder.cylinder((cx, cy), 0.28, 0.0, 0.06, mat, sections=10)
+    builder.cylinder((cx, cy), 0.03, 0.06, 0.42, mat, sections=8)
+    builder.box((cx - 0.23, cy - 0.23, 0.42), (cx + 0.23, cy + 0.23, 0.49), mat)
+    fx, fy = facing
+    bx, by = cx - 0.22 * fx, cy - 0.22 * fy  # the back's centre
+    half = (0.025, 0.22) if fx else (0.22, 0.025)
+    builder.box((bx - half[0], by - half[1], 0.55), (bx + half[0], by + half[1], 1.0), mat)
+    return (cx - 0.28, cy - 0.28, cx + 0.28, cy + 0.28)
+
+
+def _desk(builder: SceneBuilder, rng, rect, height, top_mat, body_mat, dark_mat, wall_side) -> None:
+    """An office desk over ``rect``: a top on two side panels with a modesty panel on the
+    wall side, a monitor on most and small clutter (papers, boxes) on some."""
+    x0, y0, x1, y1 = rect
+    t = 0.03
+    wx, wy = wall_side  # unit vector towards the wall behind the desk
+    builder.box((x0, y0, height - t), (x1, y1, height), top_mat)
+    if wy:  # the desk runs along x: side panels at its x ends, the modesty panel at the wall edge
+        builder.box((x0, y0, 0.0), (x0 + t, y1, height - t), body_mat)
+        builder.box((x1 - t, y0, 0.0), (x1, y1, height - t), body_mat)
+        py = y0 if wy < 0 else y1 - t
+        builder.box((x0 + t, py, 0.15), (x1 - t, py + t, height - t), body_mat)
+    else:
+        builder.box((x0, y0, 0.0), (x1, y0 + t, height - t), body_mat)
+        builder.box((x0, y1 - t, 0.0), (x1, y1, height - t), body_mat)
+        px = x0 if wx < 0 else x1 - t
+        builder.box((px, y0 + t, 0.15), (px + t, y1 - t, height - t), body_mat)
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    hx, hy = 0.5 * (x1 - x0), 0.5 * (y1 - y0)
+    if rng.random() < 0.75:  # a monitor near the back edge, facing the chair
+        w, h = float(rng.uniform(0.45, 0.65)), float(rng.uniform(0.3, 0.42))
+        mx, my = cx + wx * (hx - 0.2), cy + wy * (hy - 0.2)
+        off = float(rng.uniform(-0.2, 0.2))
+        mx, my = (mx + off * (1 - abs(wx)), my + off * (1 - abs(wy)))
+        half = (0.02, w / 2) if wx else (w / 2, 0.02)
+        builder.box((mx - half[0], my - half[1], height + 0.1), (mx + half[0], my + half[1], height + 0.1 + h), dark_mat)
+        builder.box((mx - 0.04, my - 0.04, height), (mx + 0.04, my + 0.04, height + 0.1), dark_mat)
+    for _ in range(int(rng.integers(0, 3))):  # clutter on the desk
+        s = rng.uniform(0.1, 0.35, size=2)
+        ex, ey = rng.uniform(x0 + 0.05, x1 - 0.05 - s[0]), rng.uniform(y0 + 0.05, y1 - 0.05 - s[1])
+        builder.box((ex, ey, height), (ex + s[0], ey + s[1], height + rng.uniform(0.02, 0.3)), body_mat)
+
+
+def _office_interior(builder: SceneBuilder, rng, size, plan, ceiling, mats, board_mat, dark_mat, obstacles,
+                     blocked) -> None:
+    """An office as S3DIS' *office* and *conference room* classes furnish it: workstations
+    (desk, swivel chair, monitor, clutter) along the walls, bookcases and cabinets on the
+    wall space left, a whiteboard; or, with S3DIS' share (11 conference rooms among its 170
+    offices, conference rooms and lounges), a conference table ringed with chairs. A clear
+    area is kept in the room's middle (where a scanner stands)."""
+    x0, y0, x1, y1 = plan
+    cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+    short = min(x1 - x0, y1 - y0)
+    chair_mat = mats[int(rng.integers(len(mats)))]
+    if rng.random() < 11 / 170 and short >= 4.0:  # conference room
+        along_x = (x1 - x0) >= (y1 - y0)
+        length = max(x1 - x0, y1 - y0) - 2.6
+        table_w = float(min(rng.uniform(1.0, 1.4), short - 3.3))
+        if length >= 1.6 and table_w >= 0.8:
+            hl, hw = length / 2, table_w / 2
+            rect = (cx - hl, cy - hw, cx + hl, cy + hw) if along_x else (cx - hw, cy - hl, cx + hw, cy + hl)
+            builder.box((rect[0], rect[1], 0.70), (rect[2], rect[3], 0.74), mats[0])
+            builder.box((cx - 0.3, cy - 0.3, 0.0), (cx + 0.3, cy + 0.3, 0.70), mats[0])  # the pedestal
+            obstacles.append(rect)
+            for t in np.arange(-hl + 0.4, hl - 0.39, float(rng.uniform(0.7, 0.85))):
+                for side in (-1, 1):
+                    off = hw + 0.35
+                    centre, facing = ((cx + t, cy + side * off), (0, -side)) if along_x else ((cx + side * off, cy + t), (-side, 0))
+                    obstacles.append(_office_chair(builder, centre, facing, chair_mat))
+            return
+    keep = [(cx - 0.7, cy - 0.7, cx + 0.7, cy + 0.7)] + list(blocked)
+    # Workstations along each wall (in a random order), filling part of its length.
+    for side in rng.permutation(4):
+        if side < 2:  # walls at y0 (side 0) / y1 (side 1): desks run along x
+            length_lo, length_hi = x0, x1
+            wall = (0.0, -1.0) if side == 0 else (0.0, 1.0)
+        else:
+            length_lo, length_hi = y0, y1
+            wall = (-1.0, 0.0) if side == 2 else (1.0, 0.0)
+        t = float(length_lo + rng.uniform(0.05, 0.6))
+        stop = length_lo + (length_hi - length_lo) * float(rng.uniform(0.4, 1.0))
+        while True:
+            w, d = float(rng.uniform(1.1, 1.6)), float(rng.uniform(0.6, 0.8))
+            if t + w > min(stop, length_hi - 0.05):
+                break
+            if side < 2:
+                rect = (t, y0, t + w, y0 + d) if side == 0 else (t, y1 - d, t + w, y1)
+            else:
+                rect = (x0, t, x0 + d, t + w) if side == 2 else (x1 - d, t, x1, t + w)
+            # The chair in front of the desk, facing it.
+            reach = d + float(rng.uniform(0.3, 0.55))
+            jitter = float(rng.uniform(-0.2, 0.2))
+            mid = t + w / 2 + jitter
+            if side < 2:
+                chair = (mid, y0 + reach if side == 0 else y1 - reach)
+            else:
+                chair = (x0 + reach if side == 2 else x1 - reach, mid)
+            footprint = (chair[0] - 0.28, chair[1] - 0.28, chair[0] + 0.28, chair[1] + 0.28)
+            if not (_overlaps(rect, obstacles, 0.05) or _overlaps(rect, keep, 0.0)
+                    or _overlaps(footprint, obstacles, 0.05) or _overlaps(footprint, keep, 0.0)):
+                _desk(builder, rng, rect, float(rng.uniform(0.72, 0.76)), mats[int(rng.integers(len(mats)))],
+                      mats[int(rng.integers(len(mats)))], dark_mat, wall)
+                obstacles.append(rect)
+                obstacles.append(_office_chair(builder, chair, wall, chair_mat))
+            t += w + float(rng.uniform(0.02, 0.8))
+    # Bookcases and cabinets on the wall space left.
+    for _ in range(int(rng.integers(1, 4)) * 25):
+        if place_furniture(builder, rng, size, np.array([plan]), obstacles, keep, mats, ceiling, wall_items_only=True):
+            if rng.random() < 0.4:
+                break
+    if rng.random() < 0.6:  # a whiteboard on a wall, 0.9-2.0 m up
+        w = float(min(rng.uniform(1.2, 2.4), short - 0.6))
+        side = int(rng.integers(4))
+        z0, z1 = float(rng.uniform(0.85, 1.0)), float(rng.uniform(1.9, 2.1))
+        if side < 2:
+            a = float(rng.uniform(x0 + 0.2, x1 - 0.2 - w)) if x1 - x0 > w + 0.4 else x0 + 0.2
+            y = y0 if side == 0 else y1 - 0.02
+            builder.box((a, y, z0), (a + w, y + 0.02, z1), board_mat)
+        else:
+            a = float(rng.uniform(y0 + 0.2, y1 - 0.2 - w)) if y1 - y0 > w + 0.4 else y0 + 0.2
+            x = x0 if side == 2 else x1 - 0.02
+            builder.box((x, a, z0), (x + 0.02, a + w, z1), board_mat)
 
 
 def _banquet_interior(builder: SceneBuilder, rng, palette, style, plan, mats, obstacles, blocked) -> None:
