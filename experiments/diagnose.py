@@ -128,14 +128,17 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
     ``records``: a sweep's cells (``experiments.report.read_results``); the online
     ``no_adaptation`` and ``bn_stats`` cells of adaptation seed ``seed`` are used. Returns rows
     ``{"shift", "dataset", "MAE_source", "MAE", "gap", "appearance_closed", "scale_closed",
-    "appearance", "scale", "shape", "median_ratio", "paper_MAE"}``: gap = MAE − MAE_source (in domain);
+    "appearance", "scale", "shape", "median_ratio", "paper_MAE", "oracle", "paper_oracle"}``: gap = MAE − MAE_source (in domain);
     appearance_closed = MAE − MAE of bn_stats and scale_closed = MAE − MAE with a per-image
     scale oracle (metres); appearance and scale are those over the gap, shape = 1 − appearance −
     scale (the two closed shares can overlap, so shape is a remainder, not a measurement). Where
     the target is no harder than the source (gap ≤ 0) there is no gap to share out: the three
     shares are NaN, the closed metres are still given. paper_MAE: the paper's no-adaptation MAE
     for the same shift on the real counterpart (NaN where it has none), so a reader sees how hard
-    each target is beside how hard the real one was.
+    each target is beside how hard the real one was. oracle: the share of the no-adaptation MAE
+    that training on the target's own ground truth removes (1 − MAE of ``gt_training`` / MAE of
+    ``no_adaptation``, both the sweep's cells; NaN without a gt_training cell), and paper_oracle
+    the same share in the paper's tables: how much any method could gain here and there.
     """
     paper = {name: report.load_paper_rows(report.PAPER_DATASETS[name]) for name in report.PAPER_DATASETS}
     in_domain = scale_gap(runner, runner.splits["source_val"])["MAE"]
@@ -144,6 +147,7 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
     rows = []
     for shift in ONLINE_SHIFTS:
         none, bn = cells.get((shift, "no_adaptation")), cells.get((shift, "bn_stats"))
+        oracle_cell = cells.get((shift, "gt_training"))
         if none is None or bn is None:
             continue
         split = runner.shifted(shift, seed)
@@ -152,7 +156,12 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
         for name in ["aggregated"] + names:
             keep = slice(None) if name == "aggregated" else split.dataset_ids == split.dataset_names.index(name)
             oracle = scale_oracle(pred[keep], split.depths[keep])
-            bn_mae = bn["MAE"] if name == "aggregated" else bn["per_dataset"][name]["MAE"]
+            cell_mae = lambda cell: cell["MAE"] if name == "aggregated" else cell["per_dataset"][name]["MAE"]  # noqa: E731
+            bn_mae = cell_mae(bn)
+            oracle_share = 1.0 - cell_mae(oracle_cell) / cell_mae(none) if oracle_cell is not None else float("nan")
+            paper_rows = paper.get(name, {}).get(("online", shift), {})
+            paper_none = paper_rows.get("no_adaptation", {}).get("MAE", float("nan"))
+            paper_oracle = 1.0 - paper_rows.get("gt_training", {}).get("MAE", float("nan")) / paper_none
             gap = oracle["MAE"] - in_domain
             appearance_closed, scale_closed = oracle["MAE"] - bn_mae, oracle["MAE"] - oracle["MAE_scaled"]
             share = (lambda x: x / gap) if gap > 0 else (lambda x: float("nan"))
@@ -160,23 +169,27 @@ def gap_anatomy(runner, records, *, seed: int = 0) -> List[dict]:
             rows.append({"shift": shift, "dataset": name, "MAE_source": in_domain, "MAE": oracle["MAE"], "gap": gap,
                          "appearance_closed": appearance_closed, "scale_closed": scale_closed,
                          "appearance": appearance, "scale": scale, "shape": 1.0 - appearance - scale,
-                         "median_ratio": oracle["median_ratio"],
-                         "paper_MAE": paper.get(name, {}).get(("online", shift), {}).get("no_adaptation", {}).get(
-                             "MAE", float("nan"))})
+                         "median_ratio": oracle["median_ratio"], "paper_MAE": paper_none,
+                         "oracle": oracle_share, "paper_oracle": paper_oracle})
     return rows
 
 
 def gap_anatomy_markdown(rows: Sequence[dict]) -> str:
     """``gap_anatomy``'s rows as a markdown table."""
     lines = ["| shift | data set | MAE (no adaptation) | gap over in-domain | appearance (bn_stats) | scale (oracle) "
-             "| shape (rest) | median gt / pred | paper: MAE (no adaptation) |", "|---|---|---|---|---|---|---|---|---|"]
-    def share(x: float) -> str:  # NaN where there is no gap to share out (gap <= 0)
+             "| shape (rest) | median gt / pred | paper: MAE (no adaptation) | gt training removes | paper: gt training "
+             "removes |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    def share(x: float) -> str:  # NaN where there is no gap to share out (gap <= 0) or no cell
         return "—" if math.isnan(x) else f"{100 * x:+.0f} %"
+
+    def removed(x: float) -> str:
+        return "—" if math.isnan(x) else f"{100 * x:.0f} %"
 
     for r in rows:
         lines.append(f"| {r['shift']} | {r['dataset']} | {r['MAE']:.3f} | {r['gap']:+.3f} | {share(r['appearance'])} "
                      f"| {share(r['scale'])} | {share(r['shape'])} | {r['median_ratio']:.2f} "
-                     f"| {'—' if math.isnan(r['paper_MAE']) else format(r['paper_MAE'], '.3f')} |")
+                     f"| {'—' if math.isnan(r['paper_MAE']) else format(r['paper_MAE'], '.3f')} "
+                     f"| {removed(r.get('oracle', math.nan))} | {removed(r.get('paper_oracle', math.nan))} |")
     return "\n".join(lines)
 
 

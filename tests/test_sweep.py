@@ -137,6 +137,13 @@ def test_gap_anatomy_reads_the_sweeps_cells(smoke_run, capsys):
     assert by_key[("dataset_shift", "aggregated")]["paper_MAE"] == 0.4412  # Table B.30
     assert by_key[("dataset_shift", "stanford")]["paper_MAE"] == 0.4538  # Table B.18
     assert by_key[("dataset_shift", "omniscenes")]["paper_MAE"] == 0.4334  # Table B.6
+    # What training on the target's own ground truth removes, here (the sweep's cells) and in the paper.
+    for row in rows:
+        none = records[f"online/{row['shift']}/no_adaptation/seed0"]
+        oracle = records[f"online/{row['shift']}/gt_training/seed0"]
+        pick = (lambda c: c["MAE"]) if row["dataset"] == "aggregated" else (lambda c: c["per_dataset"][row["dataset"]]["MAE"])
+        np.testing.assert_allclose(row["oracle"], 1 - pick(oracle) / pick(none), rtol=1e-9)
+    np.testing.assert_allclose(by_key[("dataset_shift", "stanford")]["paper_oracle"], 1 - 0.2624 / 0.4538)  # B.18
     assert "| shift | data set |" in (printed := capsys.readouterr().out) and "| 0.441 |" in printed
 
 
@@ -355,8 +362,10 @@ def test_gap_anatomy_table_marks_a_target_with_no_gap():
            "scale": float("nan"), "shape": float("nan"), "median_ratio": 0.95, "paper_MAE": 0.369}
     line = gap_anatomy_markdown([row, dict(row, dataset="omniscenes", gap=0.4, appearance=0.25, scale=0.5,
                                                 shape=0.25, paper_MAE=float("nan"))]).splitlines()
-    assert line[2] == "| small_scene | stanford | 0.400 | -0.050 | — | — | — | 0.95 | 0.369 |"
-    assert line[3] == "| small_scene | omniscenes | 0.400 | +0.400 | +25 % | +50 % | +25 % | 0.95 | — |"
+    assert line[2] == "| small_scene | stanford | 0.400 | -0.050 | — | — | — | 0.95 | 0.369 | — | — |"
+    assert line[3] == "| small_scene | omniscenes | 0.400 | +0.400 | +25 % | +50 % | +25 % | 0.95 | — | — | — |"
+    line = gap_anatomy_markdown([dict(row, oracle=0.2013, paper_oracle=0.4218)]).splitlines()
+    assert line[2].endswith("| 0.369 | 20 % | 42 % |")
 
 
 def test_the_compilation_cache_threshold_follows_jaxs_variable(monkeypatch):
