@@ -56,7 +56,12 @@ swivel chairs, monitors, bookcases, whiteboards, pilasters, beams); version 3 us
 own ``room`` and ``corridor`` generators, so the Stanford-like target was the source domain in
 other colours (no-adaptation MAE 0.18 m on validation rooms against 0.15 in domain, where the
 real Stanford 2D-3D-S is as hard for a Matterport3D network as OmniScenes is: paper tables B.6
-and B.18). The S3DIS class list is written from memory, as the room counts below. Version 2 had Stanford's offices at 75 % and
+and B.18). The 13 classes (ceiling, floor, wall, beam, column, window, door, table, chair, sofa,
+bookcase, board, clutter) and the 11 room types (office, conference room, hallway, auditorium,
+open space, lobby, lounge, pantry, copy room, storage, WC) are the 2D-3D-S paper's (Armeni, Sax,
+Zamir and Savarese, arXiv 1702.01105: its Table 1 gives 13 object classes, 11 scene categories,
+270 scene layouts over 6,000 m²), read in a rendering of the paper and a summary of it; the
+per-type room counts below are still from memory. Version 2 had Stanford's offices at 75 % and
 its large split 60 % hallways / 40 % auditoriums, and OmniScenes' large split wedding halls only,
 its typical rooms 80 % hotel rooms / 20 % wedding halls: the wedding hall, one scene of seven,
 held a third of its images, and the Stanford-like rooms were mostly the source's own medium
