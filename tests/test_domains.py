@@ -25,6 +25,13 @@ def _layouts():
     return [(layout, size) for layout, sizes in LAYOUTS.items() if layout != "room" for size in sizes]
 
 
+def _first_hits(scene, point, rays):
+    """For rays (N, 3) from ``point`` (3,): the triangles first hit (N,) (-1: a miss) and the
+    cosine of each hit face's normal with its ray (N,) (< 0: the surface is met from its front)."""
+    tri, _ = cast_rays(scene.mesh, np.broadcast_to(point, rays.shape), rays)
+    return tri, np.einsum("ij,ij->i", scene.mesh.face_normals[tri], rays)
+
+
 @pytest.mark.parametrize("layout,size", _layouts())
 def test_layouts_are_closed_and_filmable_by_both_rigs(layout, size):
     scene = make_scene(7, size=size, style="target", layout=layout)
@@ -34,9 +41,8 @@ def test_layouts_are_closed_and_filmable_by_both_rigs(layout, size):
         assert cams.shape == (4, 3) and yaws.shape == (4,)
         assert np.all(free_space_mask(cams[:, :2], scene.floor_rects, scene.obstacles, obstacle_margin=0.05))
         for cam in cams:
-            tri, t = cast_rays(scene.mesh, np.broadcast_to(cam, rays.shape), rays)
+            tri, facing = _first_hits(scene, cam, rays)
             assert np.all(tri >= 0), f"a ray escaped the {layout}"
-            facing = np.einsum("ij,ij->i", scene.mesh.face_normals[tri], rays)
             assert np.mean(facing >= 0) == 0, f"{layout}: camera inside a solid"
 
 
@@ -95,8 +101,8 @@ def test_office_buildings_hold_what_s3dis_labels():
             # meets a surface from its front.
             rays = camera_rays(8, 16).reshape(-1, 3)
             for light in scene.light_positions:
-                tri, _ = cast_rays(scene.mesh, np.broadcast_to(light, rays.shape), rays)
-                assert np.all(np.einsum("ij,ij->i", scene.mesh.face_normals[tri], rays) < 0), "a light inside a solid"
+                tri, facing = _first_hits(scene, light, rays)
+                assert np.all(tri >= 0) and np.all(facing < 0), "a light inside a solid"
         # Pilasters: piers of one size standing out of the long walls, 0.3-0.5 m wide, shallow
         # enough to leave the hallway its width.
         (x0, y0, x1, y1), long_x = hallway.floor_rects[0], sides[0] >= sides[1]

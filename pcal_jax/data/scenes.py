@@ -474,6 +474,7 @@ LAYOUTS: Mapping[str, Tuple[str, ...]] = {
     "office_hallway": ("large",),
 }
 _CORRIDORS = ("corridor", "office_hallway")  # long and narrow plans, doors along the long sides
+_OFFICE_BUILDING = ("office", "office_hallway")  # pilasters and beams (``_office_structure``)
 
 _LAYOUT_SPECS = {
     "corridor": _SizeSpec((1.6, 3.0), (2.5, 3.2), 0.0, (2, 4), (0.8, 1.1), 4, 0.0, 10, 1.0),
@@ -482,8 +483,8 @@ _LAYOUT_SPECS = {
     "utility": _SizeSpec((1.6, 3.2), (2.3, 2.8), 0.0, (1, 1), (0.7, 0.9), 7, 0.0, 1, 0.6),
     # Offices are rectangles (no L): rows of desks along straight walls.
     "office": _SizeSpec((3.0, 8.0), (2.6, 3.2), 0.0, (1, 2), (0.8, 1.0), 4, 0.0, 4, 1.0),
-    "office_hallway": _SizeSpec((1.6, 3.0), (2.5, 3.2), 0.0, (2, 4), (0.8, 1.1), 4, 0.0, 10, 1.0),
 }
+_LAYOUT_SPECS["office_hallway"] = _LAYOUT_SPECS["corridor"]  # a corridor's plan; the structure differs
 
 
 def make_scene(seed: int, *, size: str = "medium", style="source", layout: str = "room") -> IndoorScene:
@@ -604,7 +605,7 @@ def make_scene(seed: int, *, size: str = "medium", style="source", layout: str =
     # ---- furniture
     beams: list = []  # ceiling beams' footprints: no light fixture hangs inside one
     furniture_mats = [palette.draw(style_obj.furniture_colors, style_obj.furniture_textures) for _ in range(4)]
-    if layout in ("office", "office_hallway"):
+    if layout in _OFFICE_BUILDING:
         structure_mat = palette.draw(style_obj.wall_colors, style_obj.wall_textures)
         beams = _office_structure(builder, rng, (x0, y0, x1, y1), ceiling, structure_mat, obstacles, blocked)
     if layout == "office":
@@ -751,18 +752,27 @@ def _clear_of_beams(point, beams, clearance: float):
     return x, y
 
 
+_CHAIR_RADIUS = 0.28  # a swivel chair's base: its footprint is the square around it
+
+
+def _chair_footprint(centre) -> Tuple[float, float, float, float]:
+    """The footprint ``(xmin, ymin, xmax, ymax)`` of a swivel chair at ``centre`` (x, y)."""
+    cx, cy = centre
+    return (cx - _CHAIR_RADIUS, cy - _CHAIR_RADIUS, cx + _CHAIR_RADIUS, cy + _CHAIR_RADIUS)
+
+
 def _office_chair(builder: SceneBuilder, centre, facing, mat) -> Tuple[float, float, float, float]:
     """A swivel chair at ``centre`` (x, y) facing ``facing`` (a unit axis vector): a round
     base, a stem, a seat and a back on the side away from the desk. Returns its footprint."""
     cx, cy = centre
-    builder.cylinder((cx, cy), 0.28, 0.0, 0.06, mat, sections=10)
+    builder.cylinder((cx, cy), _CHAIR_RADIUS, 0.0, 0.06, mat, sections=10)
     builder.cylinder((cx, cy), 0.03, 0.06, 0.42, mat, sections=8)
     builder.box((cx - 0.23, cy - 0.23, 0.42), (cx + 0.23, cy + 0.23, 0.49), mat)
     fx, fy = facing
     bx, by = cx - 0.22 * fx, cy - 0.22 * fy  # the back's centre
     half = (0.025, 0.22) if fx else (0.22, 0.025)
     builder.box((bx - half[0], by - half[1], 0.55), (bx + half[0], by + half[1], 1.0), mat)
-    return (cx - 0.28, cy - 0.28, cx + 0.28, cy + 0.28)
+    return _chair_footprint(centre)
 
 
 def _desk(builder: SceneBuilder, rng, rect, height, top_mat, body_mat, dark_mat, wall_side) -> None:
@@ -852,7 +862,7 @@ def _office_interior(builder: SceneBuilder, rng, size, plan, ceiling, mats, boar
                 chair = (mid, y0 + reach if side == 0 else y1 - reach)
             else:
                 chair = (x0 + reach if side == 2 else x1 - reach, mid)
-            footprint = (chair[0] - 0.28, chair[1] - 0.28, chair[0] + 0.28, chair[1] + 0.28)
+            footprint = _chair_footprint(chair)
             if not (_overlaps(rect, obstacles, 0.05) or _overlaps(rect, keep, 0.0)
                     or _overlaps(footprint, obstacles, 0.05) or _overlaps(footprint, keep, 0.0)):
                 _desk(builder, rng, rect, float(rng.uniform(0.72, 0.76)), mats[int(rng.integers(len(mats)))],
